@@ -1,0 +1,87 @@
+//! `expo-ft`: one binary, one subcommand per job.
+
+mod bench;
+mod demos;
+mod media;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "expo-ft",
+    version,
+    about = "Sample-efficient RL finetuning of robot policies (EXPO-FT)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Built-in simulated tasks.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Task {
+    CubePick,
+}
+
+impl Task {
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::CubePick => "cube-pick",
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Record scripted-expert demonstrations into an episode store.
+    CollectDemos(demos::CollectArgs),
+    /// Render a stored episode to an animated GIF (both cameras side by side).
+    Render(media::RenderArgs),
+    /// Measure throughput (env steps per second with and without cameras).
+    Bench(bench::BenchArgs),
+    /// Report the linked libtorch and the devices it sees.
+    Doctor,
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::CollectDemos(args) => demos::collect(&args),
+        Command::Render(args) => media::render_episode(&args),
+        Command::Bench(args) => bench::run(&args),
+        Command::Doctor => {
+            let info = expo_nets::torch_info();
+            println!("libtorch: linked (tch 0.24, torch 2.11.0)");
+            println!("threads:  {}", info.threads);
+            println!(
+                "libtorch_cuda.so: {}",
+                if info.cuda_backend_loaded {
+                    "loaded"
+                } else {
+                    "not on the library path (CPU build)"
+                }
+            );
+            println!(
+                "cuda:     {} ({} device(s), cuDNN {})",
+                if info.cuda_available {
+                    "available"
+                } else {
+                    "not available"
+                },
+                info.cuda_devices,
+                if info.cudnn_available { "yes" } else { "no" }
+            );
+            Ok(())
+        }
+    }
+}
+
+/// Loads a task config from a TOML file, or the defaults.
+pub fn load_config(path: Option<&PathBuf>) -> Result<expo_sim::CubePickConfig> {
+    Ok(match path {
+        Some(p) => expo_sim::CubePickConfig::from_file(p)?,
+        None => expo_sim::CubePickConfig::default(),
+    })
+}

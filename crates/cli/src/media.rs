@@ -1,0 +1,160 @@
+//! Images out: PNG files and animated GIFs of stored episodes.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use expo_core::{Episode, Image, Observation, Source};
+use expo_replay::store::{read_episode_file, EpisodeFile};
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// An episode file (`<store>/episodes/NNNNNNNN.ep`).
+    pub episode: PathBuf,
+    /// Output GIF path.
+    #[arg(long, default_value = "episode.gif")]
+    pub out: PathBuf,
+    /// Also write every frame as a PNG into this directory.
+    #[arg(long)]
+    pub frames: Option<PathBuf>,
+    /// Nearest-neighbour upscaling of each camera image.
+    #[arg(long, default_value_t = 3)]
+    pub scale: u32,
+}
+
+/// Height of the status strip under each frame.
+const STRIP: u32 = 6;
+
+pub fn render_episode(args: &RenderArgs) -> Result<()> {
+    if !(1..=8).contains(&args.scale) {
+        bail!("--scale must be in 1..=8, got {}", args.scale);
+    }
+    let (meta, steps, final_obs) = match read_episode_file(&args.episode)? {
+        EpisodeFile::Complete(Episode {
+            meta,
+            steps,
+            final_observation,
+        }) => (meta, steps, Some(final_observation)),
+        EpisodeFile::Incomplete { meta, steps } => {
+            eprintln!(
+                "note: episode {} is incomplete; rendering its {} steps",
+                meta.id,
+                steps.len()
+            );
+            (meta, steps, None)
+        }
+    };
+    let success = steps.last().is_some_and(|s| s.success);
+    let mut frames = Vec::new();
+    for s in &steps {
+        frames.push(compose(&s.observation, args.scale, source_color(s.source))?);
+    }
+    if let Some(obs) = &final_obs {
+        let color = if success {
+            [40, 200, 80]
+        } else {
+            [200, 40, 40]
+        };
+        frames.push(compose(obs, args.scale, color)?);
+    }
+    if frames.is_empty() {
+        bail!("episode {} has no frames to render", meta.id);
+    }
+    write_gif(&args.out, &frames, 10)?;
+    if let Some(dir) = &args.frames {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+        for (i, f) in frames.iter().enumerate() {
+            write_png(&dir.join(format!("{i:04}.png")), f)?;
+        }
+    }
+    println!(
+        "rendered episode {} ({} steps, {}) to {}",
+        meta.id,
+        steps.len(),
+        if success { "success" } else { "no success" },
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Strip colour: who chose the action shown in the frame.
+fn source_color(source: Source) -> [u8; 3] {
+    match source {
+        Source::Demonstration => [230, 190, 40],
+        Source::Policy => [60, 120, 230],
+        Source::Human => [240, 120, 30],
+    }
+}
+
+/// All cameras of an observation side by side (name order), upscaled, with a
+/// coloured strip underneath.
+pub fn compose(obs: &Observation, scale: u32, strip: [u8; 3]) -> Result<Image> {
+    let images: Vec<&Image> = obs.cameras.values().collect();
+    let Some(first) = images.first() else {
+        bail!("the observation has no camera images to render");
+    };
+    let (h, w) = (first.height, first.width);
+    if images.iter().any(|i| i.height != h || i.width != w) {
+        bail!("cameras of different sizes cannot be composed side by side");
+    }
+    let (cell_w, cell_h) = (w * scale, h * scale);
+    let out_w = cell_w * images.len() as u32;
+    let out_h = cell_h + STRIP;
+    let mut data = vec![0u8; (out_w * out_h * 3) as usize];
+    for (k, img) in images.iter().enumerate() {
+        for y in 0..cell_h {
+            for x in 0..cell_w {
+                let p = img.pixel(y / scale, x / scale);
+                let i = ((y * out_w + k as u32 * cell_w + x) * 3) as usize;
+                data[i..i + 3].copy_from_slice(&p);
+            }
+        }
+    }
+    for y in cell_h..out_h {
+        for x in 0..out_w {
+            let i = ((y * out_w + x) * 3) as usize;
+            data[i..i + 3].copy_from_slice(&strip);
+        }
+    }
+    Ok(Image::new(out_h, out_w, data)?)
+}
+
+pub fn write_png(path: &Path, image: &Image) -> Result<()> {
+    let file = File::create(path).with_context(|| format!("create {}", path.display()))?;
+    let mut enc = png::Encoder::new(BufWriter::new(file), image.width, image.height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc
+        .write_header()
+        .with_context(|| format!("write {}", path.display()))?;
+    w.write_image_data(&image.data)
+        .with_context(|| format!("write {}", path.display()))?;
+    Ok(())
+}
+
+/// Writes frames of equal size as a looping GIF at `fps`.
+pub fn write_gif(path: &Path, frames: &[Image], fps: u16) -> Result<()> {
+    let Some(first) = frames.first() else {
+        bail!("no frames to write to {}", path.display());
+    };
+    let (w, h) = (
+        u16::try_from(first.width).context("frame too wide for GIF")?,
+        u16::try_from(first.height).context("frame too tall for GIF")?,
+    );
+    let file = File::create(path).with_context(|| format!("create {}", path.display()))?;
+    let mut enc = gif::Encoder::new(BufWriter::new(file), w, h, &[])
+        .with_context(|| format!("write {}", path.display()))?;
+    enc.set_repeat(gif::Repeat::Infinite)?;
+    for f in frames {
+        if f.width != first.width || f.height != first.height {
+            bail!("GIF frames must share one size");
+        }
+        let mut frame = gif::Frame::from_rgb_speed(w, h, &f.data, 10);
+        frame.delay = 100 / fps.max(1);
+        enc.write_frame(&frame)
+            .with_context(|| format!("write {}", path.display()))?;
+    }
+    Ok(())
+}

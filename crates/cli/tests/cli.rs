@@ -1,0 +1,121 @@
+//! The binary end to end on tiny inputs.
+
+use std::path::Path;
+use std::process::Command;
+
+fn expo_ft(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_expo-ft"))
+        .args(args)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+fn episode_files(dir: &Path) -> usize {
+    std::fs::read_dir(dir.join("episodes")).unwrap().count()
+}
+
+#[test]
+fn collect_demos_is_idempotent_and_render_writes_a_gif() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("demos");
+    let store_s = store.to_str().unwrap();
+    let (ok, text) = expo_ft(&["collect-demos", "--episodes", "3", "--out", store_s]);
+    assert!(ok, "{text}");
+    assert_eq!(episode_files(&store), 3);
+    let first = std::fs::read(store.join("episodes/00000000.ep")).unwrap();
+
+    let (ok, text) = expo_ft(&["collect-demos", "--episodes", "3", "--out", store_s]);
+    assert!(ok, "{text}");
+    assert!(text.contains("nothing to do"), "{text}");
+    assert_eq!(episode_files(&store), 3);
+
+    // Asking for more appends, leaving the earlier episodes untouched.
+    let (ok, text) = expo_ft(&["collect-demos", "--episodes", "4", "--out", store_s]);
+    assert!(ok, "{text}");
+    assert_eq!(episode_files(&store), 4);
+    assert_eq!(
+        std::fs::read(store.join("episodes/00000000.ep")).unwrap(),
+        first
+    );
+
+    let gif = tmp.path().join("e.gif");
+    let frames = tmp.path().join("frames");
+    let (ok, text) = expo_ft(&[
+        "render",
+        store.join("episodes/00000000.ep").to_str().unwrap(),
+        "--out",
+        gif.to_str().unwrap(),
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let bytes = std::fs::read(&gif).unwrap();
+    assert_eq!(&bytes[..6], b"GIF89a");
+    // One frame per step plus the final observation.
+    let steps: usize = text
+        .split('(')
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert_eq!(std::fs::read_dir(&frames).unwrap().count(), steps + 1);
+}
+
+#[test]
+fn demos_are_deterministic_across_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    for name in ["a", "b"] {
+        let out = tmp.path().join(name);
+        let (ok, text) = expo_ft(&[
+            "collect-demos",
+            "--episodes",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            "9",
+        ]);
+        assert!(ok, "{text}");
+    }
+    for f in ["episodes/00000000.ep", "episodes/00000001.ep"] {
+        assert_eq!(
+            std::fs::read(tmp.path().join("a").join(f)).unwrap(),
+            std::fs::read(tmp.path().join("b").join(f)).unwrap(),
+            "{f} differs between two runs with one seed"
+        );
+    }
+}
+
+#[test]
+fn bad_config_and_bad_arguments_are_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("bad.toml");
+    std::fs::write(&cfg, "image_size = 512\n").unwrap();
+    let (ok, text) = expo_ft(&[
+        "collect-demos",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        tmp.path().join("d").to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        text.contains("512x512") && text.contains("[16, 224]"),
+        "{text}"
+    );
+
+    std::fs::write(&cfg, "camera_size = 64\n").unwrap();
+    let (ok, text) = expo_ft(&["collect-demos", "--config", cfg.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(text.contains("camera_size"), "{text}");
+
+    let (ok, text) = expo_ft(&["render", tmp.path().join("missing.ep").to_str().unwrap()]);
+    assert!(!ok);
+    assert!(text.contains("missing.ep"), "{text}");
+}

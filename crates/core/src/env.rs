@@ -1,0 +1,42 @@
+//! The one trait simulators and real robots both implement.
+
+use thiserror::Error;
+
+use crate::{Action, ActionSpec, Observation, ObservationSpec, SpecError};
+
+/// What one step returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Transition {
+    pub observation: Observation,
+    pub reward: f32,
+    /// The episode ended by the task (success or irrecoverable failure).
+    pub terminated: bool,
+    /// The episode ended by the time limit.
+    pub truncated: bool,
+    pub success: bool,
+}
+
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum EnvError {
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    #[error("step called before reset (or after the episode ended); call reset(seed) first")]
+    NotReset,
+    #[error("env backend failed: {0}")]
+    Backend(String),
+}
+
+/// A seeded, steppable environment. The control loop never knows whether it
+/// drives a simulator or a robot.
+pub trait Env {
+    fn observation_spec(&self) -> &ObservationSpec;
+    fn action_spec(&self) -> &ActionSpec;
+    /// Control ticks per second.
+    fn control_hz(&self) -> f32;
+    /// Starts an episode. The same seed gives the same episode, bit for bit (for sims).
+    fn reset(&mut self, seed: u64) -> Result<Observation, EnvError>;
+    /// Executes one action. Wrong-length and non-finite actions are errors;
+    /// finite values outside the bounds are clamped.
+    fn step(&mut self, action: &Action) -> Result<Transition, EnvError>;
+}

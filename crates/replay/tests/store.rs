@@ -1,0 +1,205 @@
+//! The episode store: round trips, crash tolerance, refusals.
+
+use std::collections::BTreeMap;
+use std::fs::OpenOptions;
+use std::io::Write;
+
+use expo_core::{
+    Action, ActionSpec, CameraSpec, Episode, EpisodeKind, EpisodeMeta, Image, Observation,
+    ObservationSpec, Source, StepRecord,
+};
+use expo_replay::{EpisodeFile, EpisodeStore, StoreError, StoreHeader};
+
+fn header() -> StoreHeader {
+    StoreHeader::new(
+        "test",
+        ObservationSpec {
+            cameras: vec![CameraSpec::new("side", 16, 16).unwrap()],
+            proprio_dim: 2,
+            proprio_names: vec!["a".into(), "b".into()],
+        },
+        ActionSpec::symmetric_unit(&["x", "y"]),
+    )
+}
+
+fn obs(k: u8) -> Observation {
+    let mut cameras = BTreeMap::new();
+    let data = (0..16 * 16 * 3)
+        .map(|i| (i as u8).wrapping_add(k))
+        .collect();
+    cameras.insert("side".into(), Image::new(16, 16, data).unwrap());
+    Observation {
+        cameras,
+        proprio: vec![k as f32, -(k as f32) * 0.5],
+    }
+}
+
+fn episode(id: u64, len: usize) -> Episode {
+    let steps = (0..len)
+        .map(|t| StepRecord {
+            observation: obs(t as u8),
+            action: Action::new(vec![0.1 * t as f32, -0.2]),
+            source: if t % 3 == 0 {
+                Source::Human
+            } else {
+                Source::Policy
+            },
+            reward: if t + 1 == len { 1.0 } else { 0.0 },
+            terminated: t + 1 == len,
+            truncated: false,
+            success: t + 1 == len,
+        })
+        .collect();
+    Episode {
+        meta: EpisodeMeta {
+            id,
+            task: "test".into(),
+            kind: EpisodeKind::Online,
+            seed: 40 + id,
+        },
+        steps,
+        final_observation: obs(200),
+    }
+}
+
+#[test]
+fn episodes_round_trip_exactly_and_survive_reopening() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let (a, b) = (episode(0, 5), episode(1, 9));
+    store.write_episode(&a).unwrap();
+    store.write_episode(&b).unwrap();
+    drop(store);
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    assert_eq!(store.episode_ids().unwrap(), vec![0, 1]);
+    assert_eq!(store.next_id().unwrap(), 2);
+    let (complete, incomplete) = store.load_complete().unwrap();
+    assert!(incomplete.is_empty());
+    assert_eq!(complete, vec![a, b]);
+}
+
+#[test]
+fn an_unfinished_episode_reads_back_incomplete_with_its_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let e = episode(3, 6);
+    let mut w = store.begin(e.meta.clone()).unwrap();
+    for s in &e.steps[..4] {
+        w.append(s).unwrap();
+    }
+    w.sync().unwrap();
+    drop(w); // the process "dies" here: no End record
+    match store.read(3).unwrap() {
+        EpisodeFile::Incomplete { meta, steps } => {
+            assert_eq!(meta, e.meta);
+            assert_eq!(steps, e.steps[..4].to_vec());
+        }
+        EpisodeFile::Complete(_) => panic!("an episode without End read back complete"),
+    }
+    let (complete, incomplete) = store.load_complete().unwrap();
+    assert!(complete.is_empty());
+    assert_eq!(incomplete, vec![3]);
+}
+
+#[test]
+fn a_torn_last_write_drops_only_the_torn_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let e = episode(0, 4);
+    store.write_episode(&e).unwrap();
+    let path = store.episode_path(0);
+    let len = std::fs::metadata(&path).unwrap().len();
+    // Cut into the End record, as a crash mid-write would.
+    OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(len - 10)
+        .unwrap();
+    match store.read(0).unwrap() {
+        EpisodeFile::Incomplete { steps, .. } => assert_eq!(steps, e.steps),
+        EpisodeFile::Complete(_) => panic!("torn file read back complete"),
+    }
+}
+
+#[test]
+fn a_flipped_byte_before_the_tail_is_reported_with_its_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    store.write_episode(&episode(0, 4)).unwrap();
+    let path = store.episode_path(0);
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[200] ^= 0xff; // inside an early step record
+    std::fs::write(&path, &bytes).unwrap();
+    let err = store.read(0).unwrap_err();
+    assert!(matches!(err, StoreError::Corrupt { .. }), "{err}");
+    assert!(err.to_string().contains("checksum mismatch"), "{err}");
+    assert!(err.to_string().contains("at byte"), "{err}");
+}
+
+#[test]
+fn reopening_with_other_specs_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let mut other = header();
+    other.action_spec = ActionSpec::symmetric_unit(&["x", "y", "z"]);
+    let err = EpisodeStore::create_or_open(dir.path(), other)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            StoreError::SpecMismatch {
+                what: "action specs",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_existing_episode_is_never_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    store.write_episode(&episode(0, 3)).unwrap();
+    let err = store.write_episode(&episode(0, 5)).unwrap_err();
+    assert!(matches!(err, StoreError::Exists { id: 0, .. }), "{err}");
+    match store.read(0).unwrap() {
+        EpisodeFile::Complete(e) => assert_eq!(e.len(), 3),
+        EpisodeFile::Incomplete { .. } => panic!("original episode damaged"),
+    }
+}
+
+#[test]
+fn steps_that_break_the_spec_are_refused_before_writing() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let mut e = episode(0, 3);
+    e.steps[1].action = Action::new(vec![f32::NAN, 0.0]);
+    let err = store.write_episode(&e).unwrap_err();
+    assert!(matches!(err, StoreError::BadStep { index: 1, .. }), "{err}");
+    assert!(err.to_string().contains("NaN"), "{err}");
+    let mut e = episode(1, 3);
+    e.steps[0]
+        .observation
+        .cameras
+        .insert("side".into(), Image::black(8, 8));
+    let err = store.write_episode(&e).unwrap_err();
+    assert!(err.to_string().contains("8x8, expected 16x16"), "{err}");
+}
+
+#[test]
+fn a_directory_that_is_not_a_store_is_named_in_the_error() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("store.json"),
+        b"{\"format\": \"something else\"}",
+    )
+    .unwrap();
+    let err = EpisodeStore::open(dir.path()).err().unwrap();
+    assert!(matches!(err, StoreError::Format { .. }), "{err}");
+    let mut f = std::fs::File::create(dir.path().join("store.json")).unwrap();
+    f.write_all(b"not json").unwrap();
+    assert!(EpisodeStore::open(dir.path()).is_err());
+}

@@ -1,0 +1,159 @@
+//! The scripted cube-pick expert. It reads privileged state and decides from
+//! that state alone (no memory), so it can take over at any tick: it records
+//! demonstrations and will play the human who intervenes in simulation.
+
+use std::f32::consts::FRAC_PI_2;
+
+use expo_core::{Action, Env, EnvError, Episode, EpisodeMeta, Source, StepRecord};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::config::{ConfigError, CubePickConfig};
+use crate::cube_pick::{wrap_quarter, CubePick, CubePickState};
+
+/// Fingertip height while hovering above the cube before descending.
+const HOVER_Z: f32 = 0.085;
+/// Fingertip height at which the fingers close.
+const GRASP_Z: f32 = 0.008;
+/// Below this fingertip height, moving sideways risks hitting the cube.
+const CLEAR_Z: f32 = 0.05;
+/// Proportional gains, 1/s.
+const GAIN_POS: f32 = 5.0;
+const GAIN_YAW: f32 = 5.0;
+
+/// What the expert is doing at a tick (for logs and tests).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    Approach,
+    Descend,
+    Close,
+    Lift,
+    Retry,
+}
+
+pub struct ScriptedExpert {
+    /// Gaussian noise added to every action dimension, in action units
+    /// (actions are clamped to [-1, 1] afterwards).
+    noise: Normal<f32>,
+    rng: ChaCha8Rng,
+}
+
+impl ScriptedExpert {
+    /// An expert whose actions carry Gaussian noise of `noise_std` (>= 0).
+    pub fn new(noise_std: f32, seed: u64) -> Result<Self, ConfigError> {
+        let noise = Normal::new(0.0, noise_std).map_err(|_| {
+            ConfigError::Invalid(format!(
+                "expert noise_std must be a finite number >= 0, got {noise_std}"
+            ))
+        })?;
+        Ok(Self {
+            noise,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    /// The noise-free decision: the phase and the action.
+    pub fn plan(s: &CubePickState, cfg: &CubePickConfig) -> (Phase, [f32; 5]) {
+        let speed = |err: f32| (err * GAIN_POS / cfg.max_speed).clamp(-1.0, 1.0);
+        let cube_size = cfg.cube_size;
+        if s.grasped {
+            return (Phase::Lift, [0.0, 0.0, 1.0, 0.0, -1.0]);
+        }
+        if s.opening < cube_size - 0.01 {
+            // Shut on nothing: open and back off upwards.
+            return (Phase::Retry, [0.0, 0.0, speed(HOVER_Z - s.tcp.z), 0.0, 1.0]);
+        }
+
+        // Align the closing axis with the nearest pair of cube faces.
+        let yaw_err = wrap_quarter(s.cube_yaw() - s.yaw);
+        let target_yaw = (s.yaw + yaw_err).clamp(-FRAC_PI_2, FRAC_PI_2);
+        let yaw_cmd = ((target_yaw - s.yaw) * GAIN_YAW / cfg.max_yaw_rate).clamp(-1.0, 1.0);
+        let dx = s.cube_pos.x - s.tcp.x;
+        let dy = s.cube_pos.y - s.tcp.y;
+        let dist = dx.hypot(dy);
+        let low = s.tcp.z < HOVER_Z - 0.015;
+        let tolerance = if low { 0.012 } else { 0.005 };
+        let aligned = dist < tolerance && yaw_err.abs() < 0.06;
+        let open = 1.0;
+
+        if !aligned {
+            // Rise clear of the cube first, then travel at hover height.
+            let (vx, vy) = if s.tcp.z > CLEAR_Z || dist < 0.012 {
+                (speed(dx), speed(dy))
+            } else {
+                (0.0, 0.0)
+            };
+            let vz = speed(HOVER_Z - s.tcp.z);
+            return (Phase::Approach, [vx, vy, vz, yaw_cmd, open]);
+        }
+        if s.tcp.z > GRASP_Z + 0.003 {
+            return (
+                Phase::Descend,
+                [
+                    speed(dx),
+                    speed(dy),
+                    speed(GRASP_Z - s.tcp.z),
+                    yaw_cmd,
+                    open,
+                ],
+            );
+        }
+        (Phase::Close, [speed(dx), speed(dy), 0.0, yaw_cmd, -1.0])
+    }
+
+    /// A noisy action for the current state.
+    pub fn act(&mut self, s: &CubePickState, cfg: &CubePickConfig) -> Action {
+        let (_, clean) = Self::plan(s, cfg);
+        let values = clean
+            .iter()
+            .map(|v| (v + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
+            .collect();
+        Action::new(values)
+    }
+}
+
+/// Runs one episode of the expert from `env.reset(meta.seed)`, recording
+/// every step with [`Source::Demonstration`].
+pub fn expert_episode(
+    env: &mut CubePick,
+    expert: &mut ScriptedExpert,
+    meta: EpisodeMeta,
+) -> Result<Episode, EnvError> {
+    let mut observation = env.reset(meta.seed)?;
+    let mut steps = Vec::new();
+    loop {
+        let action = expert.act(env.state(), env.config());
+        let t = env.step(&action)?;
+        let done = t.terminated || t.truncated;
+        steps.push(StepRecord {
+            observation,
+            action,
+            source: Source::Demonstration,
+            reward: t.reward,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            success: t.success,
+        });
+        observation = t.observation;
+        if done {
+            return Ok(Episode {
+                meta,
+                steps,
+                final_observation: observation,
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quarter_wrap_picks_the_nearest_face() {
+        assert!((wrap_quarter(0.1) - 0.1).abs() < 1e-6);
+        assert!((wrap_quarter(FRAC_PI_2 + 0.1) - 0.1).abs() < 1e-6);
+        assert!((wrap_quarter(-FRAC_PI_2 - 0.1) + 0.1).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Project-local set-up: installs the libtorch that tch expects into .deps/python
+# from the PyPI PyTorch wheel. Idempotent: a second run checks a stamp and exits.
+#
+# Two routes (see README "libtorch"):
+#   lean (default, CPU): the torch wheel alone plus the two small CUDA wheels
+#     libtorch_cpu.so needs at load time (cudart, cupti); the CUDA half of the
+#     wheel is deleted and libtorch.so no longer lists libtorch_cuda.so.
+#   full (EXPO_FT_CUDA=1): the wheel with all its CUDA dependencies, untouched.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+deps="$root/.deps"
+target="$deps/python"
+torch_version=2.11.0
+cudart_version=13.0.96
+cupti_version=13.0.85
+route=lean
+[ "${EXPO_FT_CUDA:-0}" = "1" ] && route=full
+stamp="$deps/setup-$route-torch-$torch_version.ok"
+
+if [ -f "$stamp" ] && [ -f "$target/torch/lib/libtorch.so" ]; then
+  exit 0
+fi
+
+python=${PYTHON:-python3}
+command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to fetch the PyTorch wheel from PyPI" >&2; exit 1; }
+echo "setup: installing libtorch $torch_version ($route route) into $target" >&2
+rm -rf "$target" "$deps"/setup-*.ok
+mkdir -p "$target"
+pip_install() { "$python" -m pip install --disable-pip-version-check --no-warn-script-location --quiet --target "$target" "$@"; }
+
+if [ "$route" = full ]; then
+  pip_install "torch==$torch_version"
+else
+  pip_install --no-deps "torch==$torch_version" \
+    "nvidia-cuda-runtime==$cudart_version.*" "nvidia-cuda-cupti==$cupti_version.*" "patchelf==0.17.2.4"
+  lib="$target/torch/lib"
+  # The CUDA half of the wheel: not loadable without cuBLAS/cuDNN, and 1 GB of disk.
+  rm -f "$lib"/libtorch_cuda.so "$lib"/libtorch_cuda_linalg.so "$lib"/libc10_cuda.so \
+        "$lib"/libtorch_nvshmem.so "$lib"/libcaffe2_nvrtc.so "$lib"/libtorch_python.so
+  "$target/bin/patchelf" --remove-needed libtorch_cuda.so "$lib/libtorch.so"
+  rm -rf "$target/torch/_inductor" "$target/torch/testing" "$target/functorch" "$target/torchgen"
+fi
+# tch's build script reads the version from here.
+echo "$torch_version" > "$target/torch/build-version"
+touch "$stamp"
+echo "setup: done ($(du -sh "$target" | cut -f1) in .deps/python)" >&2

@@ -5,7 +5,8 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ./scripts/setup.sh
-cargo build --bin expo-ft
+# --all-targets: the same feature set as the tests, so one build serves both commands.
+cargo build --workspace --all-targets
 out=${EXPO_FT_OUT:-runs/default}
 ./target/debug/expo-ft collect-demos --task cube-pick --episodes 10 --out "$out/demos"
 ./target/debug/expo-ft render "$out/demos/episodes/00000000.ep" --out "$out/demo-0.gif"

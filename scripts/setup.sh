@@ -28,7 +28,7 @@ command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to 
 echo "setup: installing libtorch $torch_version ($route route) into $target" >&2
 rm -rf "$target" "$deps"/setup-*.ok
 mkdir -p "$target"
-pip_install() { "$python" -m pip install --disable-pip-version-check --no-warn-script-location --quiet --target "$target" "$@"; }
+pip_install() { "$python" -m pip install --root-user-action=ignore --disable-pip-version-check --no-warn-script-location --quiet --target "$target" "$@"; }
 
 if [ "$route" = full ]; then
   pip_install "torch==$torch_version"

@@ -177,7 +177,10 @@ mod tests {
     #[test]
     fn shipped_preset_equals_the_defaults() {
         let text = include_str!("../../../configs/cube-pick.toml");
-        assert_eq!(CubePickConfig::from_toml(text).unwrap(), CubePickConfig::default());
+        assert_eq!(
+            CubePickConfig::from_toml(text).unwrap(),
+            CubePickConfig::default()
+        );
     }
 
     #[test]

@@ -11,6 +11,9 @@ use expo_sim::{CubePick, CubePickConfig, ScriptedExpert};
 pub enum Target {
     /// Env steps per second of cube-pick, with and without the two cameras.
     Sim,
+    /// The learner: one update round (UTD 20, batch 64, two 64x64 cameras,
+    /// default nets), its parts, an SFT step, and OTF decision latency (8+8).
+    Learner,
 }
 
 #[derive(Args)]
@@ -28,6 +31,7 @@ pub struct BenchArgs {
 pub fn run(args: &BenchArgs) -> Result<()> {
     match args.target {
         Target::Sim => bench_sim(args),
+        Target::Learner => bench_learner(args),
     }
 }
 
@@ -80,6 +84,98 @@ fn bench_sim(args: &BenchArgs) -> Result<()> {
         "  rendering costs {:.1}x; real time is 10 steps/s, so {:.0}x faster than real time with cameras",
         without / with,
         with / 10.0
+    );
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn bench_learner(args: &BenchArgs) -> Result<()> {
+    use expo_algos::expo_ft::{ChunkBatch, ExpoFt, ExpoFtConfig, Layout};
+    use expo_core::{EpisodeKind, EpisodeMeta};
+    use expo_replay::{ReplayBuffer, SampleFrom};
+    use rand::SeedableRng;
+
+    let cfg = CubePickConfig {
+        image_size: args.image_size,
+        ..CubePickConfig::default()
+    };
+    let mut env = CubePick::new(cfg)?;
+    let mut buffer = ReplayBuffer::in_memory();
+    for i in 0..10u64 {
+        let mut expert = ScriptedExpert::new(0.1, i)?;
+        let meta = EpisodeMeta {
+            id: i,
+            task: "cube-pick".into(),
+            kind: EpisodeKind::Demonstration,
+            seed: i,
+        };
+        buffer.insert(expo_sim::expert_episode(&mut env, &mut expert, meta)?)?;
+    }
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    let agent_cfg = ExpoFtConfig::default();
+    let spec = agent_cfg.chunk_spec();
+    let cameras = layout.cameras.clone();
+    let mut agent = ExpoFt::new(agent_cfg.clone(), layout, 0, tch::Device::Cpu)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let batch = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| {
+        let starts = buffer.sample_starts(n, SampleFrom::All, rng)?;
+        let ts = starts
+            .iter()
+            .map(|s| buffer.chunk(*s, &spec))
+            .collect::<Result<Vec<_>, _>>()?;
+        ChunkBatch::from_transitions(&ts, &cameras, tch::Device::Cpu)
+    };
+    let reps = 5;
+    let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        f()?; // warm-up
+        let mut v = Vec::new();
+        for _ in 0..reps {
+            let t = Instant::now();
+            f()?;
+            v.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(median(v))
+    };
+    let n = agent_cfg.batch_size;
+    let assemble = time(&mut || {
+        batch(&mut rng, n)?;
+        Ok(())
+    })?;
+    let b = batch(&mut rng, n)?;
+    let sft = time(&mut || {
+        agent.sft_step(&b)?;
+        Ok(())
+    })?;
+    let obs = env.reset(0)?;
+    let act = time(&mut || {
+        agent.act(&obs)?;
+        Ok(())
+    })?;
+    let round = time(&mut || {
+        agent.update(|r, n| batch(r, n))?;
+        Ok(())
+    })?;
+    println!(
+        "learner, default nets (critic 10x3x256 + encoder {:?}x{}, flow 3x256, edit 3x256), \
+         batch {n}, two {size}x{size} cameras, {threads} libtorch threads, median of {reps}",
+        agent_cfg.critic_encoder.image.stage_depths,
+        agent_cfg.critic_encoder.image.filters,
+        size = args.image_size,
+        threads = tch::get_num_threads(),
+    );
+    println!("  batch assembly (64 chunk transitions -> tensors): {assemble:>8.1} ms");
+    println!("  SFT step (flow-matching, batch 64):               {sft:>8.1} ms");
+    println!(
+        "  update round (UTD {}: critic x{} + base + edit + alpha): {round:>8.1} ms",
+        agent_cfg.utd, agent_cfg.utd
+    );
+    println!(
+        "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",
+        agent_cfg.num_samples, agent_cfg.num_samples, agent_cfg.flow_steps
     );
     Ok(())
 }

@@ -3,6 +3,7 @@
 mod bench;
 mod demos;
 mod media;
+mod train;
 
 use std::path::PathBuf;
 
@@ -36,6 +37,10 @@ impl Task {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train EXPO-FT: demos -> SFT -> online RL with interventions -> evaluations.
+    Train(train::TrainArgs),
+    /// Evaluate a checkpoint over N trials without interventions.
+    Eval(train::EvalArgs),
     /// Record scripted-expert demonstrations into an episode store.
     CollectDemos(demos::CollectArgs),
     /// Render a stored episode to an animated GIF (both cameras side by side).
@@ -48,6 +53,8 @@ enum Command {
 
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Train(args) => train::train(&args),
+        Command::Eval(args) => train::eval(&args),
         Command::CollectDemos(args) => demos::collect(&args),
         Command::Render(args) => media::render_episode(&args),
         Command::Bench(args) => bench::run(&args),

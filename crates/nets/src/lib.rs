@@ -1,6 +1,41 @@
-//! Networks and tensor plumbing on tch (libtorch). This issue brings only the
-//! bridge from core types to tensors and a report of the linked libtorch; the
-//! learner's networks build on it.
+//! Networks and tensor plumbing on tch (libtorch): the bridge from core
+//! types to tensors, a report of the linked libtorch, and the networks of the
+//! EXPO-FT learner, one file each:
+//!
+//! - [`mlp`]: [`Mlp`], Linear / LayerNorm / activation stacks.
+//! - [`ensemble`]: [`EnsembleMlp`], `E` MLPs as one batched computation (the REDQ critic).
+//! - [`encoder`]: [`ResNetEncoder`] (GroupNorm ResNet) and [`ObsEncoder`] (cameras + proprio).
+//! - [`tanh_gaussian`]: [`TanhGaussian`], the squashed Gaussian policy head.
+//! - [`temperature`]: [`Temperature`], the learned entropy coefficient.
+//! - [`flow`]: [`FlowPolicy`], a flow-matching policy over action chunks.
+//! - [`polyak`]: [`polyak_update`] and [`hard_copy`] for target networks.
+//!
+//! Every network takes an `nn::Path` and names its weights below it, so
+//! checkpoint keys follow the code (`critic.hidden0.weight`,
+//! `encoder.side.stage1.block0.conv1.weight`, ...). Every component with
+//! hyperparameters has a `*Config` (serde, `deny_unknown_fields`, `Default`).
+//! Forward passes check the shapes they are given and return
+//! [`NetsError`] rather than panicking. Randomness (initialisation, sampling)
+//! comes only from libtorch's generator: seed it with `tch::manual_seed`.
+
+mod check;
+pub mod encoder;
+pub mod ensemble;
+pub mod error;
+pub mod flow;
+pub mod mlp;
+pub mod polyak;
+pub mod tanh_gaussian;
+pub mod temperature;
+
+pub use encoder::{EncoderConfig, ObsEncoder, ObsEncoderConfig, ResNetEncoder};
+pub use ensemble::{EnsembleConfig, EnsembleMlp};
+pub use error::NetsError;
+pub use flow::{FlowConfig, FlowPolicy};
+pub use mlp::{Activation, Mlp, MlpConfig};
+pub use polyak::{hard_copy, polyak_update};
+pub use tanh_gaussian::{tanh_gaussian_log_prob, TanhGaussian, TanhGaussianConfig, TanhSample};
+pub use temperature::{Temperature, TemperatureConfig};
 
 use std::sync::OnceLock;
 

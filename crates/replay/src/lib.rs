@@ -1,9 +1,13 @@
-//! Storage of executed steps. This crate holds the on-disk episode store
-//! (format in `docs/episode-store.md`); the replay buffer that assembles chunk
-//! transitions from it builds on the same files.
+//! Storage of executed steps: the on-disk episode store (format in
+//! `docs/episode-store.md`) and the replay buffer built on it, which samples
+//! chunk starts and assembles chunk transitions from executed steps.
 
+pub mod buffer;
 pub mod store;
 
+pub use buffer::{
+    BufferError, ChunkSpec, ChunkStart, ChunkTransition, EpisodeProblem, ReplayBuffer, SampleFrom,
+};
 pub use store::{
     EpisodeFile, EpisodeStore, EpisodeWriter, StoreError, StoreHeader, FORMAT_NAME, FORMAT_VERSION,
 };

@@ -4,7 +4,7 @@
 //! every step must match) and `episodes/NNNNNNNN.ep`, one file per episode.
 //! An episode file is a sequence of framed records,
 //! `[u32 LE payload length][u32 LE CRC-32 of payload][payload]`, where each
-//! payload is a MessagePack [`Record`]: one `Begin`, then `Step`s as they
+//! payload is a MessagePack `Record`: one `Begin`, then `Step`s as they
 //! happen, then `End` with the final observation. `finish` fsyncs the file
 //! and the directory. A file without `End` (a crash, a killed actor) reads
 //! back as [`EpisodeFile::Incomplete`] with every intact step; a torn last

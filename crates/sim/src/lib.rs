@@ -6,11 +6,13 @@
 pub mod config;
 pub mod cube_pick;
 pub mod expert;
+pub mod intervention;
 pub mod render;
 
 pub use config::{ConfigError, CubePickConfig};
 pub use cube_pick::{is_success, CubePick, CubePickState, SuccessInputs};
 pub use expert::{expert_episode, Phase, ScriptedExpert};
+pub use intervention::{HumanConfig, SimulatedHuman};
 
 /// Names of the built-in tasks, for the CLI.
 pub const TASKS: &[&str] = &["cube-pick"];

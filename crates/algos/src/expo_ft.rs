@@ -1,0 +1,820 @@
+//! EXPO-FT: a flow-matching base policy proposes chunks, a small tanh-Gaussian
+//! edit policy nudges them, and a REDQ critic ensemble picks the best of the
+//! base and edited candidates on the fly (OTF), both for acting and for the
+//! TD target. See `shared/docs/ALGORITHM.md`; this file reads top to bottom:
+//! config, networks, batches, OTF, the four update steps, acting, state.
+//!
+//! Chunks are flattened row-major: a chunk of `C` actions of dimension `A` is
+//! a `[C*A]` row whose first `A` values are the first action.
+
+use std::collections::BTreeMap;
+
+use expo_core::{ActionSpec, Observation, ObservationSpec};
+use expo_nets::{
+    images_to_tensor, polyak_update, rows_to_tensor, EnsembleConfig, EnsembleMlp, FlowConfig,
+    FlowPolicy, ObsEncoder, ObsEncoderConfig, TanhGaussian, TanhGaussianConfig, Temperature,
+    TemperatureConfig,
+};
+use expo_replay::{ChunkSpec, ChunkTransition};
+use rand::seq::index::sample as sample_indices;
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::augment::{augment, AugmentConfig};
+use crate::AgentError;
+
+/// Every hyperparameter of the agent. Defaults are the paper's, with a small
+/// encoder for 64x64 images on a CPU.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpoFtConfig {
+    /// Actions per base-policy chunk, `H`.
+    pub horizon: usize,
+    /// Actions executed (and scored) per decision, `C <= H`.
+    pub replan: usize,
+    /// Base samples per decision, `N` (2N candidates with the edits).
+    pub num_samples: usize,
+    /// Edit scale `beta`: edited = base + beta * tanh(u).
+    pub edit_scale: f64,
+    pub gamma: f64,
+    /// Chunks in the return (1 = one-step chunk TD).
+    pub n_step: usize,
+    /// Critic minibatches per update round.
+    pub utd: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub tau_critic: f64,
+    pub tau_base: f64,
+    /// Target-ensemble members whose minimum scores candidates and backs up values.
+    pub target_subsample: usize,
+    /// Euler steps of base-policy sampling.
+    pub flow_steps: usize,
+    /// Share of each critic batch drawn from demonstrations (RLPD-style);
+    /// absent: uniform over all stored steps.
+    pub demo_fraction: Option<f32>,
+    /// Train the base policy on successful episodes only.
+    pub base_successful_only: bool,
+    pub critic: EnsembleConfig,
+    pub critic_encoder: ObsEncoderConfig,
+    pub edit: TanhGaussianConfig,
+    pub temperature: TemperatureConfig,
+    pub base: FlowConfig,
+    pub augment: AugmentConfig,
+}
+
+impl Default for ExpoFtConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 8,
+            replan: 8,
+            num_samples: 8,
+            edit_scale: 0.2,
+            gamma: 0.99,
+            n_step: 1,
+            utd: 20,
+            batch_size: 64,
+            lr: 3e-4,
+            tau_critic: 5e-3,
+            tau_base: 1e-3,
+            target_subsample: 2,
+            flow_steps: 10,
+            demo_fraction: None,
+            base_successful_only: false,
+            critic: EnsembleConfig::default(),
+            critic_encoder: ObsEncoderConfig::default(),
+            edit: TanhGaussianConfig::default(),
+            temperature: TemperatureConfig::default(),
+            base: FlowConfig::default(),
+            augment: AugmentConfig::default(),
+        }
+    }
+}
+
+impl ExpoFtConfig {
+    pub fn validate(&self) -> Result<(), AgentError> {
+        let bad = |m: String| Err(AgentError::Config(m));
+        if self.replan == 0 {
+            return bad("replan (C) must be at least 1".into());
+        }
+        if self.replan > self.horizon {
+            return bad(format!(
+                "replan (C = {}) must not exceed horizon (H = {}): the robot cannot execute \
+                 more actions than a chunk holds",
+                self.replan, self.horizon
+            ));
+        }
+        if self.base.horizon != self.horizon as i64 {
+            return bad(format!(
+                "base.horizon ({}) must equal horizon ({})",
+                self.base.horizon, self.horizon
+            ));
+        }
+        for (name, v) in [
+            ("num_samples", self.num_samples),
+            ("n_step", self.n_step),
+            ("utd", self.utd),
+            ("batch_size", self.batch_size),
+            ("flow_steps", self.flow_steps),
+        ] {
+            if v == 0 {
+                return bad(format!("{name} must be at least 1"));
+            }
+        }
+        if !(self.edit_scale > 0.0 && self.edit_scale.is_finite()) {
+            return bad(format!("edit_scale must be > 0, got {}", self.edit_scale));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return bad(format!("gamma must be in (0, 1], got {}", self.gamma));
+        }
+        for (name, v) in [("tau_critic", self.tau_critic), ("tau_base", self.tau_base)] {
+            if !(v > 0.0 && v <= 1.0) {
+                return bad(format!("{name} must be in (0, 1], got {v}"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("lr must be > 0, got {}", self.lr));
+        }
+        if self.target_subsample == 0 || self.target_subsample as i64 > self.critic.members {
+            return bad(format!(
+                "target_subsample ({}) must be in 1..={} (critic.members)",
+                self.target_subsample, self.critic.members
+            ));
+        }
+        if let Some(f) = self.demo_fraction {
+            if !(0.0..=1.0).contains(&f) {
+                return bad(format!("demo_fraction must be in [0, 1], got {f}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The replay buffer's chunk layout for this agent.
+    pub fn chunk_spec(&self) -> ChunkSpec {
+        ChunkSpec {
+            chunk_len: self.replan,
+            horizon: self.horizon,
+            gamma: self.gamma as f32,
+            n_step: self.n_step,
+        }
+    }
+}
+
+/// Images (one `[B, 3, H, W]` float tensor per camera, spec order) and proprio `[B, P]`.
+pub struct ObsTensors {
+    pub images: Vec<Tensor>,
+    pub proprio: Tensor,
+}
+
+impl ObsTensors {
+    pub fn from_observations(
+        obs: &[&Observation],
+        cameras: &[String],
+        device: Device,
+    ) -> Result<Self, AgentError> {
+        let mut images = Vec::with_capacity(cameras.len());
+        for name in cameras {
+            let imgs: Vec<_> = obs
+                .iter()
+                .map(|o| {
+                    o.camera(name).ok_or_else(|| {
+                        AgentError::Config(format!("observation lacks camera '{name}'"))
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            images.push(images_to_tensor(&imgs, device)?);
+        }
+        let rows: Vec<&[f32]> = obs.iter().map(|o| o.proprio.as_slice()).collect();
+        Ok(Self {
+            images,
+            proprio: rows_to_tensor(&rows, device),
+        })
+    }
+
+    fn augmented(&self, cfg: &AugmentConfig) -> Self {
+        Self {
+            images: self.images.iter().map(|i| augment(i, cfg)).collect(),
+            proprio: self.proprio.shallow_clone(),
+        }
+    }
+}
+
+/// A minibatch of chunk transitions as tensors.
+pub struct ChunkBatch {
+    pub obs: ObsTensors,
+    pub next_obs: ObsTensors,
+    /// Executed chunk `[B, C*A]`.
+    pub actions: Tensor,
+    /// Discounted reward inside the chunk(s) `[B]`.
+    pub reward: Tensor,
+    /// Bootstrap factor `gamma^k` `[B]`.
+    pub discount: Tensor,
+    /// 1.0 where the episode terminated inside `[B]`.
+    pub done: Tensor,
+    /// Base-policy target chunk `[B, H*A]`.
+    pub base_actions: Tensor,
+}
+
+impl ChunkBatch {
+    pub fn from_transitions(
+        ts: &[ChunkTransition<'_>],
+        cameras: &[String],
+        device: Device,
+    ) -> Result<Self, AgentError> {
+        let obs: Vec<&Observation> = ts.iter().map(|t| t.observation).collect();
+        let next: Vec<&Observation> = ts.iter().map(|t| t.next_observation).collect();
+        let actions: Vec<&[f32]> = ts.iter().map(|t| t.actions.as_slice()).collect();
+        let base: Vec<&[f32]> = ts.iter().map(|t| t.base_actions.as_slice()).collect();
+        let col = |f: &dyn Fn(&ChunkTransition<'_>) -> f32| {
+            Tensor::from_slice(&ts.iter().map(f).collect::<Vec<f32>>()).to_device(device)
+        };
+        Ok(Self {
+            obs: ObsTensors::from_observations(&obs, cameras, device)?,
+            next_obs: ObsTensors::from_observations(&next, cameras, device)?,
+            actions: rows_to_tensor(&actions, device),
+            reward: col(&|t| t.reward),
+            discount: col(&|t| t.discount),
+            done: col(&|t| if t.done { 1.0 } else { 0.0 }),
+            base_actions: rows_to_tensor(&base, device),
+        })
+    }
+}
+
+/// The critic: encoder + ensemble of Q heads on `(features, chunk)`.
+struct Critic {
+    encoder: ObsEncoder,
+    q: EnsembleMlp,
+}
+
+impl Critic {
+    fn new(vs: &VarStore, layout: &Layout, cfg: &ExpoFtConfig) -> Result<Self, AgentError> {
+        let root = vs.root();
+        let encoder = ObsEncoder::new(
+            &root / "encoder",
+            &layout.cameras,
+            layout.proprio_dim,
+            &cfg.critic_encoder,
+        )?;
+        let q = EnsembleMlp::new(
+            &root / "q",
+            encoder.out_dim() + layout.chunk_dim(cfg.replan),
+            1,
+            &cfg.critic,
+        )?;
+        Ok(Self { encoder, q })
+    }
+
+    fn features(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
+        Ok(self.encoder.forward(&obs.images, &obs.proprio)?)
+    }
+
+    /// `features [R, F]`, `chunks [R, C*A]` -> `[E, R]`.
+    fn q_values(&self, features: &Tensor, chunks: &Tensor) -> Result<Tensor, AgentError> {
+        let x = Tensor::cat(&[features, chunks], 1);
+        Ok(self.q.forward(&x)?.squeeze_dim(2))
+    }
+
+    /// Only the members listed (`[J]`): `[J, R]`.
+    fn q_members(
+        &self,
+        features: &Tensor,
+        chunks: &Tensor,
+        members: &Tensor,
+    ) -> Result<Tensor, AgentError> {
+        let x = Tensor::cat(&[features, chunks], 1);
+        Ok(self.q.forward_members(&x, members)?.squeeze_dim(2))
+    }
+}
+
+struct Base {
+    policy: FlowPolicy,
+}
+
+impl Base {
+    fn new(vs: &VarStore, layout: &Layout, cfg: &ExpoFtConfig) -> Result<Self, AgentError> {
+        let policy = FlowPolicy::new(
+            vs.root() / "policy",
+            &layout.cameras,
+            layout.proprio_dim,
+            layout.action_dim,
+            &cfg.base,
+        )?;
+        Ok(Self { policy })
+    }
+
+    /// `n` chunks per observation, cut to the first `C` actions: `[B*n, C*A]`
+    /// (row `b*n + i` is sample `i` of observation `b`).
+    fn propose(
+        &self,
+        obs: &ObsTensors,
+        n: i64,
+        c: usize,
+        steps: usize,
+        a: i64,
+    ) -> Result<Tensor, AgentError> {
+        let features = self.policy.encode(&obs.images, &obs.proprio)?;
+        let chunks = self.policy.sample_n(&features, n, steps)?;
+        Ok(chunks.narrow(1, 0, c as i64 * a))
+    }
+}
+
+/// Names and sizes the networks are built for.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Layout {
+    pub cameras: Vec<String>,
+    pub proprio_dim: i64,
+    pub action_dim: i64,
+}
+
+impl Layout {
+    pub fn new(obs: &ObservationSpec, act: &ActionSpec) -> Self {
+        Self {
+            cameras: obs.cameras.iter().map(|c| c.name.clone()).collect(),
+            proprio_dim: obs.proprio_dim as i64,
+            action_dim: act.dim() as i64,
+        }
+    }
+
+    fn chunk_dim(&self, c: usize) -> i64 {
+        c as i64 * self.action_dim
+    }
+}
+
+/// What the critic scored: the winning chunk per observation, its value and
+/// whether an edited candidate won.
+struct OtfChoice {
+    /// `[B, C*A]`
+    chunk: Tensor,
+    /// `[B]`: min over the subsampled members, of the winner.
+    value: Tensor,
+    /// `[B]` bool-as-float: 1 where an edited candidate won.
+    edited: Tensor,
+}
+
+/// Losses and statistics of one update round, logged per episode.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct UpdateInfo {
+    pub critic_loss: f64,
+    pub q_mean: f64,
+    pub target_mean: f64,
+    pub base_loss: f64,
+    pub edit_loss: f64,
+    pub alpha: f64,
+    pub edit_entropy: f64,
+    /// Share of TD-target candidates that were edited chunks.
+    pub edited_share: f64,
+}
+
+/// What one decision returned.
+#[derive(Clone, Debug)]
+pub struct Decision {
+    /// The chosen chunk, `C` actions of `A` values, flattened.
+    pub chunk: Vec<f32>,
+    pub edited: bool,
+    pub q: f32,
+}
+
+pub struct ExpoFt {
+    cfg: ExpoFtConfig,
+    layout: Layout,
+    device: Device,
+    critic_vs: VarStore,
+    critic: Critic,
+    critic_target_vs: VarStore,
+    critic_target: Critic,
+    edit_vs: VarStore,
+    edit: TanhGaussian,
+    alpha_vs: VarStore,
+    temperature: Temperature,
+    base_vs: VarStore,
+    base: Base,
+    base_target_vs: VarStore,
+    base_target: Base,
+    critic_opt: Adam,
+    edit_opt: Adam,
+    alpha_opt: Adam,
+    base_opt: Adam,
+    rng: ChaCha8Rng,
+    updates: u64,
+}
+
+impl ExpoFt {
+    pub fn new(
+        cfg: ExpoFtConfig,
+        layout: Layout,
+        seed: u64,
+        device: Device,
+    ) -> Result<Self, AgentError> {
+        cfg.validate()?;
+        tch::manual_seed(seed as i64);
+        let critic_vs = VarStore::new(device);
+        let critic = Critic::new(&critic_vs, &layout, &cfg)?;
+        let mut critic_target_vs = VarStore::new(device);
+        let critic_target = Critic::new(&critic_target_vs, &layout, &cfg)?;
+        critic_target_vs.copy(&critic_vs)?;
+        critic_target_vs.freeze();
+        let edit_vs = VarStore::new(device);
+        let feat = critic.encoder.out_dim();
+        let chunk = layout.chunk_dim(cfg.replan);
+        let edit = TanhGaussian::new(edit_vs.root() / "edit", feat + chunk, chunk, &cfg.edit)?;
+        let alpha_vs = VarStore::new(device);
+        let temperature = Temperature::new(alpha_vs.root() / "temperature", &cfg.temperature)?;
+        let base_vs = VarStore::new(device);
+        let base = Base::new(&base_vs, &layout, &cfg)?;
+        let mut base_target_vs = VarStore::new(device);
+        let base_target = Base::new(&base_target_vs, &layout, &cfg)?;
+        base_target_vs.copy(&base_vs)?;
+        base_target_vs.freeze();
+        let critic_opt = Adam::new(&critic_vs, cfg.lr);
+        let edit_opt = Adam::new(&edit_vs, cfg.lr);
+        let alpha_opt = Adam::new(&alpha_vs, cfg.lr);
+        let base_opt = Adam::new(&base_vs, cfg.lr);
+        Ok(Self {
+            cfg,
+            layout,
+            device,
+            critic_vs,
+            critic,
+            critic_target_vs,
+            critic_target,
+            edit_vs,
+            edit,
+            alpha_vs,
+            temperature,
+            base_vs,
+            base,
+            base_target_vs,
+            base_target,
+            critic_opt,
+            edit_opt,
+            alpha_opt,
+            base_opt,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0xa6e7),
+            updates: 0,
+        })
+    }
+
+    pub fn config(&self) -> &ExpoFtConfig {
+        &self.cfg
+    }
+
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// Update rounds done so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The agent's own RNG (batch sampling, target subsets, libtorch seeds).
+    pub fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+
+    /// Reseeds libtorch's generator from the agent's RNG, so every random
+    /// tensor is a function of state the checkpoint holds.
+    fn reseed_torch(&mut self) {
+        tch::manual_seed((self.rng.next_u64() >> 1) as i64);
+    }
+
+    fn target_members(&mut self) -> Tensor {
+        let e = self.cfg.critic.members as usize;
+        let k = self.cfg.target_subsample;
+        let idx: Vec<i64> = sample_indices(&mut self.rng, e, k)
+            .into_iter()
+            .map(|i| i as i64)
+            .collect();
+        Tensor::from_slice(&idx).to_device(self.device)
+    }
+
+    /// Edits base chunks with the edit policy: `features [B*n, F]` (detached),
+    /// `base [B*n, C*A]` -> (edited chunk, log-prob of the edit `[B*n]`).
+    fn edit_chunks(
+        &self,
+        features: &Tensor,
+        base: &Tensor,
+        deterministic: bool,
+    ) -> Result<(Tensor, Tensor), AgentError> {
+        let x = Tensor::cat(&[features, base], 1);
+        let s = self.edit.sample(&x, deterministic)?;
+        let edited = (base + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
+        let log_prob = scaled_edit_log_prob(&s.log_prob, base.size()[1], self.cfg.edit_scale);
+        Ok((edited, log_prob))
+    }
+
+    /// OTF selection among `base [B*N, C*A]` and their edits, scored by the
+    /// minimum over `members` of `critic`'s Q on `score_features [B, F]`;
+    /// the edit policy sees `edit_features [B, F]`.
+    fn otf(
+        &self,
+        critic: &Critic,
+        score_features: &Tensor,
+        edit_features: &Tensor,
+        base: &Tensor,
+        members: &Tensor,
+    ) -> Result<OtfChoice, AgentError> {
+        let b = score_features.size()[0];
+        let n = self.cfg.num_samples as i64;
+        let d = base.size()[1];
+        let edit_in = edit_features.repeat_interleave_self_int(n, 0, None);
+        let (edited, _) = self.edit_chunks(&edit_in, base, false)?;
+        // Candidates [B, 2N, D]: the N base chunks, then their N edits.
+        let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
+        let flat = candidates.view([b * 2 * n, d]);
+        let feats = score_features.repeat_interleave_self_int(2 * n, 0, None);
+        let j = members.size()[0];
+        let q = critic
+            .q_members(&feats, &flat, members)?
+            .view([j, b, 2 * n]);
+        let all = Tensor::arange(j, (Kind::Int64, q.device()));
+        let (best, value) = otf_select(&q, &all);
+        let chunk = candidates
+            .gather(1, &best.view([b, 1, 1]).expand([b, 1, d], false), false)
+            .squeeze_dim(1);
+        let edited = best.ge(n).to_kind(Kind::Float);
+        Ok(OtfChoice {
+            chunk,
+            value,
+            edited,
+        })
+    }
+
+    /// One critic step on `batch` (already sampled); returns (loss, q mean,
+    /// target mean, edited share) and the augmented observations for reuse.
+    fn critic_step(&mut self, batch: &ChunkBatch) -> Result<(UpdateInfo, ObsTensors), AgentError> {
+        let obs = batch.obs.augmented(&self.cfg.augment);
+        let next = batch.next_obs.augmented(&self.cfg.augment);
+        let members = self.target_members();
+        let n = self.cfg.num_samples as i64;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        let (target, edited_share) = tch::no_grad(|| -> Result<(Tensor, f64), AgentError> {
+            // The target encoder's features serve both the target Q-nets and
+            // the edit policy at s' (the online encoder trails them by Polyak).
+            let score_features = self.critic_target.features(&next)?;
+            let base = self
+                .base_target
+                .propose(&next, n, c, self.cfg.flow_steps, a)?;
+            let choice = self.otf(
+                &self.critic_target,
+                &score_features,
+                &score_features,
+                &base,
+                &members,
+            )?;
+            let y = td_target(&batch.reward, &batch.discount, &batch.done, &choice.value);
+            Ok((y, choice.edited.mean(Kind::Float).double_value(&[])))
+        })?;
+        let features = self.critic.features(&obs)?;
+        let q = self.critic.q_values(&features, &batch.actions)?;
+        let loss = (&q - target.unsqueeze(0)).square().mean(Kind::Float);
+        self.critic_opt.backward_step(&loss);
+        polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau_critic)?;
+        let info = UpdateInfo {
+            critic_loss: loss.double_value(&[]),
+            q_mean: q.mean(Kind::Float).double_value(&[]),
+            target_mean: target.mean(Kind::Float).double_value(&[]),
+            edited_share,
+            ..UpdateInfo::default()
+        };
+        Ok((info, obs))
+    }
+
+    /// Flow-matching step of the base policy on `obs` (augmented) and target
+    /// chunks `[B, H*A]`; Polyak of its target copy.
+    fn base_step(&mut self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
+        let features = self.base.policy.encode(&obs.images, &obs.proprio)?;
+        let loss = self.base.policy.loss_sampled(&features, chunks)?;
+        self.base_opt.backward_step(&loss);
+        polyak_update(&self.base_target_vs, &self.base_vs, self.cfg.tau_base)?;
+        Ok(loss.double_value(&[]))
+    }
+
+    /// Edit-policy step (maximise Q of edited base chunks with an entropy
+    /// bonus), then the temperature step. Returns (edit loss, alpha, entropy).
+    fn edit_and_alpha_step(&mut self, obs: &ObsTensors) -> Result<(f64, f64, f64), AgentError> {
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        let (features, base) = tch::no_grad(|| -> Result<(Tensor, Tensor), AgentError> {
+            let f = self.critic.features(obs)?;
+            let b = self.base.propose(obs, 1, c, self.cfg.flow_steps, a)?;
+            Ok((f, b))
+        })?;
+        let (edited, log_prob) = self.edit_chunks(&features, &base, false)?;
+        let q = self
+            .critic
+            .q_values(&features, &edited)?
+            .mean_dim(0, false, Kind::Float);
+        let alpha = self.temperature.alpha().detach();
+        let loss = (&alpha * &log_prob - q).mean(Kind::Float);
+        self.edit_opt.backward_step(&loss);
+        let entropy = (-log_prob).detach();
+        let target_entropy = -(self.layout.chunk_dim(c) as f64) / 2.0;
+        let alpha_loss = self.temperature.loss(&entropy, target_entropy)?;
+        self.alpha_opt.backward_step(&alpha_loss);
+        Ok((
+            loss.double_value(&[]),
+            self.temperature.value(),
+            entropy.mean(Kind::Float).double_value(&[]),
+        ))
+    }
+
+    /// One update round: `utd` critic minibatches, then on the last one a
+    /// base step, an edit step and a temperature step. `sample` draws a
+    /// minibatch of chunk transitions given the agent's RNG.
+    pub fn update<F>(&mut self, mut sample: F) -> Result<UpdateInfo, AgentError>
+    where
+        F: FnMut(&mut ChaCha8Rng, usize) -> Result<ChunkBatch, AgentError>,
+    {
+        self.reseed_torch();
+        let mut sums = UpdateInfo::default();
+        let mut last = None;
+        for _ in 0..self.cfg.utd {
+            let batch = sample(&mut self.rng, self.cfg.batch_size)?;
+            let (info, obs) = self.critic_step(&batch)?;
+            sums.critic_loss += info.critic_loss;
+            sums.q_mean += info.q_mean;
+            sums.target_mean += info.target_mean;
+            sums.edited_share += info.edited_share;
+            last = Some((batch, obs));
+        }
+        let k = self.cfg.utd as f64;
+        let mut info = UpdateInfo {
+            critic_loss: sums.critic_loss / k,
+            q_mean: sums.q_mean / k,
+            target_mean: sums.target_mean / k,
+            edited_share: sums.edited_share / k,
+            ..UpdateInfo::default()
+        };
+        if let Some((batch, obs)) = last {
+            info.base_loss = self.base_step(&obs, &batch.base_actions)?;
+            let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs)?;
+            info.edit_loss = edit_loss;
+            info.alpha = alpha;
+            info.edit_entropy = entropy;
+        }
+        self.updates += 1;
+        Ok(info)
+    }
+
+    /// Supervised flow-matching step of the base policy alone (the SFT
+    /// phase). Returns the loss.
+    pub fn sft_step(&mut self, batch: &ChunkBatch) -> Result<f64, AgentError> {
+        self.reseed_torch();
+        let obs = batch.obs.augmented(&self.cfg.augment);
+        let features = self.base.policy.encode(&obs.images, &obs.proprio)?;
+        let loss = self
+            .base
+            .policy
+            .loss_sampled(&features, &batch.base_actions)?;
+        self.base_opt.backward_step(&loss);
+        Ok(loss.double_value(&[]))
+    }
+
+    /// After SFT: the base target starts equal to the finetuned base.
+    pub fn sync_base_target(&mut self) -> Result<(), AgentError> {
+        Ok(expo_nets::hard_copy(&self.base_target_vs, &self.base_vs)?)
+    }
+
+    /// One decision for one observation: OTF over N base samples and their
+    /// edits, scored by the minimum of a random pair of target Q-nets.
+    pub fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+        self.reseed_torch();
+        let members = self.target_members();
+        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        let n = self.cfg.num_samples as i64;
+        tch::no_grad(|| {
+            let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
+            let score = self.critic_target.features(&t)?;
+            let edit = self.critic.features(&t)?;
+            let choice = self.otf(&self.critic_target, &score, &edit, &base, &members)?;
+            Ok(Decision {
+                chunk: Vec::<f32>::try_from(&choice.chunk.view([-1]))?,
+                edited: choice.edited.double_value(&[0]) > 0.5,
+                q: choice.value.double_value(&[0]) as f32,
+            })
+        })
+    }
+
+    /// The base policy alone (no critic, no edit): the SFT policy's action.
+    pub fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
+        self.reseed_torch();
+        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        tch::no_grad(|| {
+            let chunk = self.base.propose(&t, 1, c, self.cfg.flow_steps, a)?;
+            Ok(Vec::<f32>::try_from(&chunk.view([-1]))?)
+        })
+    }
+
+    /// Draws a random u64 from the agent's RNG (for callers that need a
+    /// reproducible stream tied to the agent's state).
+    pub fn next_seed(&mut self) -> u64 {
+        self.rng.random()
+    }
+
+    /// Every network and optimiser, by file stem, for checkpoints.
+    pub fn var_stores(&self) -> [(&'static str, &VarStore); 6] {
+        [
+            ("critic", &self.critic_vs),
+            ("critic_target", &self.critic_target_vs),
+            ("edit", &self.edit_vs),
+            ("temperature", &self.alpha_vs),
+            ("base", &self.base_vs),
+            ("base_target", &self.base_target_vs),
+        ]
+    }
+
+    pub fn var_stores_mut(&mut self) -> [(&'static str, &mut VarStore); 6] {
+        [
+            ("critic", &mut self.critic_vs),
+            ("critic_target", &mut self.critic_target_vs),
+            ("edit", &mut self.edit_vs),
+            ("temperature", &mut self.alpha_vs),
+            ("base", &mut self.base_vs),
+            ("base_target", &mut self.base_target_vs),
+        ]
+    }
+
+    pub fn optimizers(&self) -> [(&'static str, &Adam); 4] {
+        [
+            ("critic", &self.critic_opt),
+            ("edit", &self.edit_opt),
+            ("temperature", &self.alpha_opt),
+            ("base", &self.base_opt),
+        ]
+    }
+
+    pub fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 4] {
+        [
+            ("critic", &mut self.critic_opt),
+            ("edit", &mut self.edit_opt),
+            ("temperature", &mut self.alpha_opt),
+            ("base", &mut self.base_opt),
+        ]
+    }
+
+    /// Counters and RNG state, for checkpoints.
+    pub fn counters(&self) -> AgentCounters {
+        AgentCounters {
+            updates: self.updates,
+            rng: self.rng.clone(),
+        }
+    }
+
+    pub fn restore_counters(&mut self, c: AgentCounters) {
+        self.updates = c.updates;
+        self.rng = c.rng;
+    }
+}
+
+/// The agent's non-tensor state.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct AgentCounters {
+    pub updates: u64,
+    pub rng: ChaCha8Rng,
+}
+
+/// OTF's core: given candidate scores `[E, B, K]` of every ensemble member
+/// and the members to use, the argmax over `K` of the members' minimum, per
+/// row (`[B]`), and that minimum (`[B]`).
+pub fn otf_select(scores: &Tensor, members: &Tensor) -> (Tensor, Tensor) {
+    let s = scores.index_select(0, members).min_dim(0, false).0;
+    let best = s.argmax(1, false);
+    let value = s.gather(1, &best.unsqueeze(1), false).squeeze_dim(1);
+    (best, value)
+}
+
+/// Log-density of an edit `beta * tanh(u)` from the log-density of `tanh(u)`:
+/// scaling a `dim`-dimensional variable by `beta` divides its density by
+/// `beta^dim`.
+pub fn scaled_edit_log_prob(tanh_log_prob: &Tensor, dim: i64, edit_scale: f64) -> Tensor {
+    tanh_log_prob - dim as f64 * edit_scale.ln()
+}
+
+/// The chunk TD target `y = R + gamma^k (1 - done) v(s')`, with the bootstrap
+/// factor `discount = gamma^k` per row (no entropy term in the backup).
+pub fn td_target(reward: &Tensor, discount: &Tensor, done: &Tensor, next_value: &Tensor) -> Tensor {
+    reward + discount * (1.0 - done) * next_value
+}
+
+/// Checkpointable tensors of every optimiser, prefixed by optimiser name.
+pub fn optimizer_tensors(agent: &ExpoFt) -> (BTreeMap<String, Tensor>, BTreeMap<String, u64>) {
+    let mut tensors = BTreeMap::new();
+    let mut steps = BTreeMap::new();
+    for (name, opt) in agent.optimizers() {
+        let (state, step) = opt.state();
+        for (k, t) in state {
+            tensors.insert(format!("{name}/{k}"), t);
+        }
+        steps.insert(name.to_string(), step);
+    }
+    (tensors, steps)
+}

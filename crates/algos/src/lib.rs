@@ -1,0 +1,24 @@
+//! Learning algorithms on tch.
+
+pub mod adam;
+pub mod augment;
+pub mod expo_ft;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum AgentError {
+    #[error("invalid agent config: {0}")]
+    Config(String),
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    #[error(transparent)]
+    Nets(#[from] expo_nets::NetsError),
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+    #[error(transparent)]
+    Buffer(#[from] expo_replay::BufferError),
+    #[error(transparent)]
+    Spec(#[from] expo_core::SpecError),
+}

@@ -1,0 +1,137 @@
+//! EXPO-FT's pieces on small tensors with hand-checked values.
+
+use expo_algos::expo_ft::{
+    otf_select, scaled_edit_log_prob, td_target, ExpoFt, ExpoFtConfig, Layout,
+};
+use expo_nets::tanh_gaussian_log_prob;
+use tch::{Device, Tensor};
+
+fn t(v: &[f32]) -> Tensor {
+    Tensor::from_slice(v)
+}
+
+#[test]
+fn otf_picks_the_argmax_of_the_members_minimum() {
+    // scores[e][b][k] for 3 members, 2 observations, 3 candidates.
+    let scores = t(&[
+        // member 0
+        1.0, 5.0, 3.0, /* */ 0.0, 2.0, 9.0, //
+        // member 1 (not used)
+        -9.0, -9.0, -9.0, /* */ -9.0, -9.0, -9.0, //
+        // member 2
+        2.0, 1.0, 2.5, /* */ 4.0, 1.0, 8.0,
+    ])
+    .view([3, 2, 3]);
+    let members = Tensor::from_slice(&[0i64, 2]);
+    let (best, value) = otf_select(&scores, &members);
+    // Row 0: minima (1, 1, 2.5) -> candidate 2 with 2.5.
+    // Row 1: minima (0, 1, 8)   -> candidate 2 with 8.
+    assert_eq!(Vec::<i64>::try_from(&best).unwrap(), vec![2, 2]);
+    assert_eq!(Vec::<f32>::try_from(&value).unwrap(), vec![2.5, 8.0]);
+    // With member 1 in the subset every minimum is -9 and the first wins.
+    let (best, value) = otf_select(&scores, &Tensor::from_slice(&[0i64, 1]));
+    assert_eq!(Vec::<i64>::try_from(&best).unwrap(), vec![0, 0]);
+    assert_eq!(Vec::<f32>::try_from(&value).unwrap(), vec![-9.0, -9.0]);
+}
+
+#[test]
+fn td_target_matches_a_hand_computation_with_gamma_to_the_c_and_done() {
+    let g8 = 0.99f32.powi(8);
+    let y = td_target(
+        &t(&[0.0, 1.0, 0.5]),
+        &t(&[g8, g8, 0.99f32.powi(3)]),
+        &t(&[0.0, 1.0, 0.0]),
+        &t(&[2.0, 3.0, 4.0]),
+    );
+    let y = Vec::<f32>::try_from(&y).unwrap();
+    assert!((y[0] - 2.0 * 0.922_744_7).abs() < 1e-5, "{y:?}");
+    assert_eq!(y[1], 1.0, "done: no bootstrap");
+    assert!((y[2] - (0.5 + 4.0 * 0.970_299)).abs() < 1e-5, "{y:?}");
+}
+
+#[test]
+fn edit_log_prob_matches_its_closed_form() {
+    // D = 2: z = (0.3, -1.2), mean = (0.1, -1.0), log_std = (-0.5, 0.2), beta = 0.2.
+    let z = t(&[0.3, -1.2]).view([1, 2]);
+    let mean = t(&[0.1, -1.0]).view([1, 2]);
+    let log_std = t(&[-0.5, 0.2]).view([1, 2]);
+    let tanh_lp = tanh_gaussian_log_prob(&z, &mean, &log_std).unwrap();
+    let got = scaled_edit_log_prob(&tanh_lp, 2, 0.2).double_value(&[0]);
+    let mut want = 0.0f64;
+    for (z, m, ls) in [(0.3f64, 0.1f64, -0.5f64), (-1.2, -1.0, 0.2)] {
+        let s = ls.exp();
+        let gauss = -0.5 * ((z - m) / s).powi(2) - ls - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        want += gauss - (1.0 - z.tanh().powi(2)).ln();
+    }
+    want -= 2.0 * 0.2f64.ln();
+    assert!((got - want).abs() < 1e-5, "got {got}, closed form {want}");
+}
+
+fn tiny_config() -> ExpoFtConfig {
+    let mut cfg = ExpoFtConfig {
+        horizon: 4,
+        replan: 2,
+        num_samples: 3,
+        utd: 2,
+        batch_size: 4,
+        flow_steps: 2,
+        ..ExpoFtConfig::default()
+    };
+    cfg.base.horizon = 4;
+    cfg.critic.members = 4;
+    cfg.critic.hidden = vec![16, 16];
+    cfg.edit.hidden = vec![16];
+    cfg.base.hidden = vec![16];
+    cfg.critic_encoder.image.filters = 4;
+    cfg.critic_encoder.image.out_dim = 8;
+    cfg.base.encoder = cfg.critic_encoder.clone();
+    cfg
+}
+
+#[test]
+fn inconsistent_configs_are_refused_with_the_reason() {
+    let mut cfg = tiny_config();
+    cfg.replan = 5;
+    let err = cfg.validate().unwrap_err().to_string();
+    assert!(
+        err.contains("replan (C = 5) must not exceed horizon (H = 4)"),
+        "{err}"
+    );
+    let mut cfg = tiny_config();
+    cfg.target_subsample = 9;
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("target_subsample"));
+    let mut cfg = tiny_config();
+    cfg.base.horizon = 3;
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("base.horizon"));
+}
+
+#[test]
+fn acting_returns_c_actions_within_bounds() {
+    let layout = Layout {
+        cameras: vec!["side".into()],
+        proprio_dim: 3,
+        action_dim: 2,
+    };
+    let mut agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
+    let mut cameras = std::collections::BTreeMap::new();
+    cameras.insert("side".to_string(), expo_core::Image::black(16, 16));
+    let obs = expo_core::Observation {
+        cameras,
+        proprio: vec![0.1, 0.2, 0.3],
+    };
+    let d = agent.act(&obs).unwrap();
+    assert_eq!(d.chunk.len(), 2 * 2);
+    assert!(d.chunk.iter().all(|v| (-1.0..=1.0).contains(v)));
+    assert!(d.q.is_finite());
+    // Acting twice draws fresh samples from the agent's RNG.
+    let d2 = agent.act(&obs).unwrap();
+    assert_ne!(d.chunk, d2.chunk);
+}

@@ -1,0 +1,105 @@
+//! `expo-ft train` and `expo-ft eval`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use expo_algos::expo_ft::{ExpoFt, Layout};
+use expo_core::Env;
+use expo_learner::{checkpoint, evaluate, Limits, TrainConfig, Trainer};
+use expo_sim::CubePick;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Training config (TOML); the built-in cube-pick preset when absent.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory: replay, checkpoint, metrics, curves.
+    #[arg(long, default_value = "runs/cube-pick")]
+    pub out: PathBuf,
+    /// Continue the run in --out from its checkpoint (its own config wins).
+    #[arg(long)]
+    pub resume: bool,
+    /// Override the config's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop (with a checkpoint) after this many online episodes; resume later.
+    #[arg(long)]
+    pub stop_after_episodes: Option<u64>,
+    /// No progress bars (logs only).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn train(args: &TrainArgs) -> Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => TrainConfig::from_file(p)?,
+        None => TrainConfig::default(),
+    };
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    let mut trainer = Trainer::open(cfg, &args.out, args.resume, !args.quiet)?;
+    let s = trainer.run(Limits {
+        episodes: args.stop_after_episodes,
+    })?;
+    let fmt = |e: &Option<expo_learner::train::EvalRecord>| {
+        e.as_ref()
+            .map_or("-".to_string(), |e| format!("{}/{}", e.successes, e.trials))
+    };
+    println!("run:            {}", args.out.display());
+    println!("SFT policy:     {}", fmt(&s.sft));
+    println!("latest eval:    {}", fmt(&s.last));
+    match s.first_perfect_at {
+        Some(steps) => println!(
+            "first perfect:  {steps} online steps ({:.1} robot minutes at 10 Hz)",
+            steps as f64 / 600.0
+        ),
+        None => println!("first perfect:  not reached"),
+    }
+    println!(
+        "online:         {} steps in {} episodes; wall time {:.1} min",
+        s.online_steps,
+        s.online_episodes,
+        s.wall_s / 60.0
+    );
+    println!(
+        "files:          metrics.jsonl, evals.jsonl, curves.png, checkpoint/ in {}",
+        args.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A checkpoint directory (`<run>/checkpoint`).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long, default_value_t = 30)]
+    pub trials: usize,
+    /// Evaluate the base policy alone (no critic, no edits).
+    #[arg(long)]
+    pub base_only: bool,
+}
+
+pub fn eval(args: &EvalArgs) -> Result<()> {
+    let dir = checkpoint::locate(&args.checkpoint).with_context(|| {
+        format!(
+            "{} holds no checkpoint (expected state.json inside)",
+            args.checkpoint.display()
+        )
+    })?;
+    let cfg = checkpoint::load_config(&dir)?;
+    let mut env = CubePick::new(cfg.task.clone())?;
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu)?;
+    let state = checkpoint::load(&dir, &mut agent)?;
+    let (successes, mean_len) = evaluate(&mut agent, &mut env, args.trials, args.base_only)?;
+    println!(
+        "{successes}/{} successes ({} policy, checkpoint at {} online steps, mean length {mean_len:.1} steps)",
+        args.trials,
+        if args.base_only { "base" } else { "EXPO-FT" },
+        state.online_steps
+    );
+    Ok(())
+}

@@ -1,0 +1,156 @@
+//! The training run's config: one TOML file, every section typed, unknown
+//! fields rejected. Presets per task live in `configs/`.
+
+use std::path::Path;
+
+use expo_algos::expo_ft::ExpoFtConfig;
+use expo_sim::{CubePickConfig, HumanConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::LearnerError;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Seeds networks, sampling, env episodes and the simulated human.
+    pub seed: u64,
+    pub task: CubePickConfig,
+    pub demos: DemoConfig,
+    pub sft: SftConfig,
+    pub online: OnlineConfig,
+    pub eval: EvalConfig,
+    pub human: HumanConfig,
+    pub agent: ExpoFtConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DemoConfig {
+    /// Scripted-expert demonstrations recorded before SFT.
+    pub episodes: usize,
+    /// The expert's action noise while demonstrating.
+    pub noise: f32,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 10,
+            noise: 0.1,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SftConfig {
+    /// Flow-matching steps of the base policy on the demonstrations.
+    pub steps: usize,
+}
+
+impl Default for SftConfig {
+    fn default() -> Self {
+        Self { steps: 1500 }
+    }
+}
+
+/// When update rounds run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "kebab-case")]
+pub enum Schedule {
+    /// `rounds` update rounds after every episode (the paper's default).
+    PerEpisode { rounds: usize },
+    /// One update round every `every` env steps, during the episode.
+    PerStep { every: usize },
+    /// `rounds` update rounds after every `episodes` episodes.
+    EveryEpisodes { episodes: usize, rounds: usize },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineConfig {
+    /// Online env steps of the whole run.
+    pub steps: u64,
+    pub schedule: Schedule,
+    /// Stop early once an evaluation succeeds on every trial.
+    pub stop_when_perfect: bool,
+}
+
+impl Default for OnlineConfig {
+    fn default() -> Self {
+        Self {
+            steps: 10_000,
+            schedule: Schedule::PerEpisode { rounds: 3 },
+            stop_when_perfect: false,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Trials per evaluation (no interventions).
+    pub trials: usize,
+    /// Evaluate every this many online steps (and at the start and the end).
+    pub every: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            trials: 30,
+            every: 1000,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn from_file(path: &Path) -> Result<Self, LearnerError> {
+        let text = std::fs::read_to_string(path).map_err(|e| LearnerError::Io {
+            what: format!("read config {}", path.display()),
+            source: e,
+        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    pub fn from_toml(text: &str) -> Result<Self, LearnerError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> Result<String, LearnerError> {
+        toml::to_string_pretty(self).map_err(|e| LearnerError::Config(e.to_string()))
+    }
+
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        self.task
+            .validate()
+            .map_err(|e| LearnerError::Config(format!("task: {e}")))?;
+        self.human
+            .validate()
+            .map_err(|e| LearnerError::Config(format!("human: {e}")))?;
+        self.agent
+            .validate()
+            .map_err(|e| LearnerError::Config(format!("agent: {e}")))?;
+        let bad = |m: &str| Err(LearnerError::Config(m.to_string()));
+        if self.demos.episodes == 0 {
+            return bad("demos.episodes must be at least 1: SFT needs demonstrations");
+        }
+        if self.eval.trials == 0 || self.eval.every == 0 {
+            return bad("eval.trials and eval.every must be at least 1");
+        }
+        match self.online.schedule {
+            Schedule::PerEpisode { rounds: 0 } | Schedule::EveryEpisodes { rounds: 0, .. } => {
+                bad("online.schedule.rounds must be at least 1")
+            }
+            Schedule::PerStep { every: 0 } | Schedule::EveryEpisodes { episodes: 0, .. } => {
+                bad("online.schedule.every / episodes must be at least 1")
+            }
+            _ => Ok(()),
+        }
+    }
+}

@@ -1,0 +1,36 @@
+//! The learner: the training loop, evaluation, checkpoints and metrics.
+
+pub mod checkpoint;
+pub mod config;
+pub mod metrics;
+pub mod plot;
+pub mod train;
+
+pub use config::{Schedule, TrainConfig};
+pub use train::{evaluate, Limits, TrainSummary, Trainer};
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum LearnerError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        source: std::io::Error,
+    },
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    #[error(transparent)]
+    Agent(#[from] expo_algos::AgentError),
+    #[error(transparent)]
+    Env(#[from] expo_core::EnvError),
+    #[error(transparent)]
+    Sim(#[from] expo_sim::ConfigError),
+    #[error(transparent)]
+    Store(#[from] expo_replay::StoreError),
+    #[error(transparent)]
+    Buffer(#[from] expo_replay::BufferError),
+}

@@ -1,0 +1,704 @@
+//! The whole run in one process: demonstrations -> SFT of the base policy ->
+//! online episodes with OTF acting, simulated interventions and update
+//! rounds -> periodic 30-trial evaluations. Everything durable lives in the
+//! run directory:
+//!
+//! ```text
+//! <run>/config.toml      the config this run uses
+//! <run>/replay/          the episode store (demos + online episodes)
+//! <run>/checkpoint/      networks, optimisers, counters (see checkpoint.rs)
+//! <run>/metrics.jsonl    one line per online episode
+//! <run>/evals.jsonl      one line per evaluation
+//! <run>/curves.png       success and intervention rate against online steps
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use expo_algos::expo_ft::{ChunkBatch, ExpoFt, Layout, UpdateInfo};
+use expo_algos::AgentError;
+use expo_core::{Action, Env, Episode, EpisodeKind, EpisodeMeta, Source, StepRecord};
+use expo_replay::{ChunkSpec, EpisodeStore, ReplayBuffer, SampleFrom, StoreHeader};
+use expo_sim::{expert_episode, CubePick, ScriptedExpert, SimulatedHuman};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::Device;
+
+use crate::config::Schedule;
+use crate::metrics::MetricsLog;
+use crate::plot::{self, Panel, Series};
+use crate::{checkpoint, LearnerError, TrainConfig};
+
+/// Evaluation trials use fixed seeds, the same for every run, so scores of
+/// different runs and seeds are comparable.
+pub const EVAL_SEED_BASE: u64 = 10_000_000;
+
+/// Where the run is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Phase {
+    Sft,
+    Online,
+    Done,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRecord {
+    pub online_steps: u64,
+    pub successes: usize,
+    pub trials: usize,
+    pub mean_length: f64,
+    /// `sft` (base policy alone) or `expo-ft` (OTF with edits).
+    pub policy: String,
+    pub wall_s: f64,
+}
+
+/// The trainer's counters; checkpointed with the agent.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub phase: Phase,
+    pub online_steps: u64,
+    pub online_episodes: u64,
+    pub next_eval_at: u64,
+    pub evals: Vec<EvalRecord>,
+    /// Wall time spent before this process started (resumes add up).
+    pub wall_s: f64,
+    /// Episodes in the replay buffer when the checkpoint was written.
+    pub buffer_episodes: usize,
+}
+
+/// What `train` reports at the end.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub sft: Option<EvalRecord>,
+    pub last: Option<EvalRecord>,
+    /// Online steps at the first evaluation with every trial a success.
+    pub first_perfect_at: Option<u64>,
+    pub online_steps: u64,
+    pub online_episodes: u64,
+    pub wall_s: f64,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    pub episode: u64,
+    pub online_steps: u64,
+    /// Online steps as minutes of robot time at the control rate.
+    pub robot_minutes: f64,
+    pub success: bool,
+    pub length: usize,
+    pub intervention_rate: f32,
+    pub watched: bool,
+    /// Share of this episode's decisions whose winner was an edited chunk.
+    pub edited_share_acting: f64,
+    pub q_acting: f64,
+    pub updates: u64,
+    #[serde(flatten)]
+    pub update: Option<UpdateInfo>,
+    pub wall_s: f64,
+}
+
+/// Caller-side limits, for pausing a run (tests, `--stop-after-episodes`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Limits {
+    /// Stop (with a checkpoint) after this many online episodes in this process.
+    pub episodes: Option<u64>,
+}
+
+fn mix(seed: u64, stream: u64, index: u64) -> u64 {
+    // splitmix64 of a combined key: decorrelated streams from one seed.
+    let mut z = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(stream.wrapping_mul(0xD1B5_4A32_D192_ED03))
+        .wrapping_add(index);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+const STREAM_DEMO: u64 = 1;
+const STREAM_ONLINE: u64 = 2;
+const STREAM_HUMAN: u64 = 3;
+const STREAM_WATCH: u64 = 4;
+const STREAM_EXPERT: u64 = 5;
+
+/// Draws a minibatch of chunk transitions.
+fn sample_batch(
+    buffer: &ReplayBuffer,
+    spec: &ChunkSpec,
+    from: SampleFrom,
+    demo_fraction: Option<f32>,
+    cameras: &[String],
+    rng: &mut ChaCha8Rng,
+    n: usize,
+) -> Result<ChunkBatch, AgentError> {
+    let starts = match (from, demo_fraction) {
+        (SampleFrom::All, Some(f)) => buffer.sample_mixed(n, f, rng)?,
+        _ => buffer.sample_starts(n, from, rng)?,
+    };
+    let transitions = starts
+        .iter()
+        .map(|s| buffer.chunk(*s, spec))
+        .collect::<Result<Vec<_>, _>>()?;
+    ChunkBatch::from_transitions(&transitions, cameras, Device::Cpu)
+}
+
+/// Runs `trials` evaluation episodes without interventions.
+pub fn evaluate(
+    agent: &mut ExpoFt,
+    env: &mut CubePick,
+    trials: usize,
+    base_only: bool,
+) -> Result<(usize, f64), LearnerError> {
+    let c = agent.config().replan;
+    let a = env.action_spec().dim();
+    let (mut successes, mut steps) = (0, 0usize);
+    for i in 0..trials {
+        let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
+        'episode: loop {
+            let chunk = if base_only {
+                agent.act_base(&obs)?
+            } else {
+                agent.act(&obs)?.chunk
+            };
+            for k in 0..c {
+                let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;
+                steps += 1;
+                obs = t.observation;
+                if t.terminated || t.truncated {
+                    successes += usize::from(t.success);
+                    break 'episode;
+                }
+            }
+        }
+    }
+    Ok((successes, steps as f64 / trials.max(1) as f64))
+}
+
+pub struct Trainer {
+    cfg: TrainConfig,
+    out: PathBuf,
+    env: CubePick,
+    eval_env: CubePick,
+    agent: ExpoFt,
+    buffer: ReplayBuffer,
+    state: TrainerState,
+    metrics: MetricsLog,
+    evals: MetricsLog,
+    started: Instant,
+    bar: Option<ProgressBar>,
+    last_update: Option<UpdateInfo>,
+}
+
+impl Trainer {
+    /// Opens a run directory: fresh (refusing one that already holds a
+    /// checkpoint) or, with `resume`, from its checkpoint.
+    pub fn open(
+        cfg: TrainConfig,
+        out: &Path,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self, LearnerError> {
+        let ckpt_dir = out.join("checkpoint");
+        let existing = checkpoint::locate(&ckpt_dir);
+        if existing.is_some() && !resume {
+            return Err(LearnerError::Config(format!(
+                "{} already holds a run; pass --resume to continue it, or choose another --out",
+                out.display()
+            )));
+        }
+        let cfg = match &existing {
+            Some(dir) if resume => checkpoint::load_config(dir)?,
+            _ => cfg,
+        };
+        cfg.validate()?;
+        std::fs::create_dir_all(out).map_err(|e| LearnerError::Io {
+            what: format!("create {}", out.display()),
+            source: e,
+        })?;
+        std::fs::write(out.join("config.toml"), cfg.to_toml()?).map_err(|e| LearnerError::Io {
+            what: format!("write {}/config.toml", out.display()),
+            source: e,
+        })?;
+        let env = CubePick::new(cfg.task.clone())?;
+        let eval_env = CubePick::new(cfg.task.clone())?;
+        let layout = Layout::new(env.observation_spec(), env.action_spec());
+        let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, Device::Cpu)?;
+        let header = StoreHeader::new(
+            "cube-pick",
+            env.observation_spec().clone(),
+            env.action_spec().clone(),
+        );
+        let store = EpisodeStore::create_or_open(&out.join("replay"), header)?;
+        let buffer = ReplayBuffer::open(store)?;
+        let state = match &existing {
+            Some(dir) if resume => checkpoint::load(dir, &mut agent)?,
+            _ => TrainerState {
+                phase: Phase::Sft,
+                online_steps: 0,
+                online_episodes: 0,
+                next_eval_at: cfg.eval.every,
+                evals: Vec::new(),
+                wall_s: 0.0,
+                buffer_episodes: 0,
+            },
+        };
+        if resume && buffer.episodes().len() > state.buffer_episodes && state.phase != Phase::Sft {
+            eprintln!(
+                "note: the replay holds {} episodes newer than the checkpoint; they are kept \
+                 (nothing recorded is dropped) and the run continues from the checkpoint",
+                buffer.episodes().len() - state.buffer_episodes
+            );
+        }
+        let metrics =
+            MetricsLog::append(&out.join("metrics.jsonl")).map_err(|e| LearnerError::Io {
+                what: "open metrics.jsonl".into(),
+                source: e,
+            })?;
+        let evals = MetricsLog::append(&out.join("evals.jsonl")).map_err(|e| LearnerError::Io {
+            what: "open evals.jsonl".into(),
+            source: e,
+        })?;
+        let bar = progress.then(|| {
+            let bar = ProgressBar::new(cfg.online.steps);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{prefix:>6} [{bar:28}] {pos}/{len} steps {elapsed} (eta {eta}) {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            bar
+        });
+        Ok(Self {
+            cfg,
+            out: out.to_path_buf(),
+            env,
+            eval_env,
+            agent,
+            buffer,
+            state,
+            metrics,
+            evals,
+            started: Instant::now(),
+            bar,
+            last_update: None,
+        })
+    }
+
+    pub fn agent(&self) -> &ExpoFt {
+        &self.agent
+    }
+
+    pub fn agent_mut(&mut self) -> &mut ExpoFt {
+        &mut self.agent
+    }
+
+    pub fn state(&self) -> &TrainerState {
+        &self.state
+    }
+
+    pub fn buffer(&self) -> &ReplayBuffer {
+        &self.buffer
+    }
+
+    fn wall(&self) -> f64 {
+        self.state.wall_s + self.started.elapsed().as_secs_f64()
+    }
+
+    fn say(&self, msg: String) {
+        match &self.bar {
+            Some(bar) => bar.println(msg),
+            None => eprintln!("{msg}"),
+        }
+    }
+
+    /// Records scripted-expert demonstrations until the buffer holds enough.
+    fn collect_demos(&mut self) -> Result<(), LearnerError> {
+        let want = self.cfg.demos.episodes;
+        let mut attempt = 0u64;
+        while self.buffer.num_episodes(SampleFrom::Demonstrations) < want {
+            if attempt > 20 * want as u64 {
+                return Err(LearnerError::Config(format!(
+                    "the expert failed too often to record {want} demonstrations; lower demos.noise"
+                )));
+            }
+            let seed = mix(self.cfg.seed, STREAM_DEMO, attempt);
+            let mut expert = ScriptedExpert::new(
+                self.cfg.demos.noise,
+                mix(self.cfg.seed, STREAM_EXPERT, attempt),
+            )?;
+            attempt += 1;
+            let meta = EpisodeMeta {
+                id: self.buffer.next_episode_id(),
+                task: "cube-pick".into(),
+                kind: EpisodeKind::Demonstration,
+                seed,
+            };
+            let episode = expert_episode(&mut self.env, &mut expert, meta)?;
+            if episode.success() {
+                self.buffer.insert(episode)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn sft(&mut self) -> Result<(), LearnerError> {
+        let steps = self.cfg.sft.steps;
+        let bar = self.bar.as_ref().map(|_| {
+            let b = ProgressBar::new(steps as u64);
+            b.set_style(
+                ProgressStyle::with_template("   sft [{bar:28}] {pos}/{len} steps {elapsed} {msg}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            b
+        });
+        let spec = self.cfg.agent.chunk_spec();
+        let cameras = self.agent.layout().cameras.clone();
+        let n = self.cfg.agent.batch_size;
+        let mut loss = 0.0;
+        for i in 0..steps {
+            let batch = sample_batch(
+                &self.buffer,
+                &spec,
+                SampleFrom::Demonstrations,
+                None,
+                &cameras,
+                self.agent.rng(),
+                n,
+            )?;
+            loss = self.agent.sft_step(&batch)?;
+            if let Some(b) = &bar {
+                b.set_position(i as u64 + 1);
+                if i % 50 == 0 {
+                    b.set_message(format!("loss {loss:.4}"));
+                }
+            }
+        }
+        if let Some(b) = bar {
+            b.finish_and_clear();
+        }
+        self.agent.sync_base_target()?;
+        let (successes, mean_length) = evaluate(
+            &mut self.agent,
+            &mut self.eval_env,
+            self.cfg.eval.trials,
+            true,
+        )?;
+        let rec = EvalRecord {
+            online_steps: 0,
+            successes,
+            trials: self.cfg.eval.trials,
+            mean_length,
+            policy: "sft".into(),
+            wall_s: self.wall(),
+        };
+        self.say(format!(
+            "SFT ({steps} steps, final loss {loss:.4}): {successes}/{} on evaluation",
+            self.cfg.eval.trials
+        ));
+        self.record_eval(rec)?;
+        self.state.phase = Phase::Online;
+        self.checkpoint()
+    }
+
+    fn record_eval(&mut self, rec: EvalRecord) -> Result<(), LearnerError> {
+        self.evals.write(&rec).map_err(|e| LearnerError::Io {
+            what: "write evals.jsonl".into(),
+            source: e,
+        })?;
+        self.state.evals.push(rec);
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> Result<(), LearnerError> {
+        self.state.buffer_episodes = self.buffer.episodes().len();
+        let mut state = self.state.clone();
+        state.wall_s = self.wall();
+        checkpoint::save(&self.out.join("checkpoint"), &self.agent, &state, &self.cfg)
+    }
+
+    /// Runs update rounds on the whole buffer.
+    fn update_rounds(&mut self, rounds: usize) -> Result<(), LearnerError> {
+        let spec = self.cfg.agent.chunk_spec();
+        let cameras = self.agent.layout().cameras.clone();
+        let demo_fraction = self.cfg.agent.demo_fraction;
+        let buffer = &self.buffer;
+        for _ in 0..rounds {
+            let info = self.agent.update(|rng, n| {
+                sample_batch(
+                    buffer,
+                    &spec,
+                    SampleFrom::All,
+                    demo_fraction,
+                    &cameras,
+                    rng,
+                    n,
+                )
+            })?;
+            self.last_update = Some(info);
+        }
+        Ok(())
+    }
+
+    /// One online episode: OTF decisions every C steps, the simulated human
+    /// overriding steps when it intervenes, then the episode into the replay.
+    fn online_episode(&mut self) -> Result<EpisodeMetrics, LearnerError> {
+        let k = self.state.online_episodes;
+        let seed = mix(self.cfg.seed, STREAM_ONLINE, k);
+        let mut human =
+            SimulatedHuman::new(self.cfg.human.clone(), mix(self.cfg.seed, STREAM_HUMAN, k))?;
+        let mut watch_rng = ChaCha8Rng::seed_from_u64(mix(self.cfg.seed, STREAM_WATCH, k));
+        human.begin_episode(self.state.online_steps, &mut watch_rng);
+        let c = self.cfg.agent.replan;
+        let a = self.env.action_spec().dim();
+        let mut obs = self.env.reset(seed)?;
+        let mut steps: Vec<StepRecord> = Vec::new();
+        let (mut decisions, mut edited, mut q_sum) = (0usize, 0usize, 0.0f64);
+        let per_step = match self.cfg.online.schedule {
+            Schedule::PerStep { every } => Some(every as u64),
+            _ => None,
+        };
+        'episode: loop {
+            let d = self.agent.act(&obs)?;
+            decisions += 1;
+            edited += usize::from(d.edited);
+            q_sum += d.q as f64;
+            for i in 0..c {
+                let (action, source) = match human.tick(self.env.state(), self.env.config()) {
+                    Some(h) => (h, Source::Human),
+                    None => (
+                        Action::new(d.chunk[i * a..(i + 1) * a].to_vec()),
+                        Source::Policy,
+                    ),
+                };
+                let t = self.env.step(&action)?;
+                let done = t.terminated || t.truncated;
+                steps.push(StepRecord {
+                    observation: std::mem::replace(&mut obs, t.observation),
+                    action,
+                    source,
+                    reward: t.reward,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    success: t.success,
+                });
+                self.state.online_steps += 1;
+                if let Some(every) = per_step {
+                    if self.state.online_steps.is_multiple_of(every) {
+                        self.update_rounds(1)?;
+                    }
+                }
+                if done {
+                    break 'episode;
+                }
+            }
+        }
+        let episode = Episode {
+            meta: EpisodeMeta {
+                id: self.buffer.next_episode_id(),
+                task: "cube-pick".into(),
+                kind: EpisodeKind::Online,
+                seed,
+            },
+            steps,
+            final_observation: obs,
+        };
+        let metrics = EpisodeMetrics {
+            episode: k,
+            online_steps: self.state.online_steps,
+            robot_minutes: self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0,
+            success: episode.success(),
+            length: episode.len(),
+            intervention_rate: episode.intervention_rate(),
+            watched: human.watching(),
+            edited_share_acting: edited as f64 / decisions.max(1) as f64,
+            q_acting: q_sum / decisions.max(1) as f64,
+            updates: 0,
+            update: None,
+            wall_s: 0.0,
+        };
+        self.buffer.insert(episode)?;
+        self.state.online_episodes += 1;
+        Ok(metrics)
+    }
+
+    /// Runs (or continues) the whole training; returns the summary.
+    pub fn run(&mut self, limits: Limits) -> Result<TrainSummary, LearnerError> {
+        self.collect_demos()?;
+        if self.state.phase == Phase::Sft {
+            self.sft()?;
+        }
+        if let Some(bar) = &self.bar {
+            bar.set_prefix("online");
+            bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
+        }
+        let mut episodes_here = 0u64;
+        while self.state.phase == Phase::Online {
+            if self.state.online_steps >= self.cfg.online.steps {
+                self.evaluate_now()?;
+                self.state.phase = Phase::Done;
+                self.checkpoint()?;
+                break;
+            }
+            let mut m = self.online_episode()?;
+            let k = self.state.online_episodes;
+            match self.cfg.online.schedule {
+                Schedule::PerEpisode { rounds } => self.update_rounds(rounds)?,
+                Schedule::EveryEpisodes { episodes, rounds }
+                    if k.is_multiple_of(episodes as u64) =>
+                {
+                    self.update_rounds(rounds)?
+                }
+                _ => {}
+            }
+            m.updates = self.agent.updates();
+            m.update = self.last_update.clone();
+            m.wall_s = self.wall();
+            self.metrics.write(&m).map_err(|e| LearnerError::Io {
+                what: "write metrics.jsonl".into(),
+                source: e,
+            })?;
+            if let Some(bar) = &self.bar {
+                bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
+            }
+            if self.state.online_steps >= self.state.next_eval_at {
+                while self.state.next_eval_at <= self.state.online_steps {
+                    self.state.next_eval_at += self.cfg.eval.every;
+                }
+                let perfect = self.evaluate_now()?;
+                if perfect && self.cfg.online.stop_when_perfect {
+                    self.state.phase = Phase::Done;
+                }
+            }
+            self.checkpoint()?;
+            self.write_curves()?;
+            episodes_here += 1;
+            if limits.episodes.is_some_and(|n| episodes_here >= n) {
+                break;
+            }
+        }
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+        self.write_curves()?;
+        Ok(self.summary())
+    }
+
+    /// Evaluates the current policy; true when every trial succeeded.
+    fn evaluate_now(&mut self) -> Result<bool, LearnerError> {
+        if self
+            .state
+            .evals
+            .last()
+            .is_some_and(|e| e.online_steps == self.state.online_steps && e.policy == "expo-ft")
+        {
+            return Ok(false);
+        }
+        let trials = self.cfg.eval.trials;
+        let (successes, mean_length) =
+            evaluate(&mut self.agent, &mut self.eval_env, trials, false)?;
+        self.say(format!(
+            "eval at {} online steps ({:.1} robot minutes): {successes}/{trials}",
+            self.state.online_steps,
+            self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0
+        ));
+        if let Some(bar) = &self.bar {
+            bar.set_message(format!("last eval {successes}/{trials}"));
+        }
+        let rec = EvalRecord {
+            online_steps: self.state.online_steps,
+            successes,
+            trials,
+            mean_length,
+            policy: "expo-ft".into(),
+            wall_s: self.wall(),
+        };
+        self.record_eval(rec)?;
+        Ok(successes == trials)
+    }
+
+    fn summary(&self) -> TrainSummary {
+        let evals = &self.state.evals;
+        TrainSummary {
+            sft: evals.iter().find(|e| e.policy == "sft").cloned(),
+            last: evals.iter().rev().find(|e| e.policy == "expo-ft").cloned(),
+            first_perfect_at: evals
+                .iter()
+                .find(|e| e.policy == "expo-ft" && e.successes == e.trials)
+                .map(|e| e.online_steps),
+            online_steps: self.state.online_steps,
+            online_episodes: self.state.online_episodes,
+            wall_s: self.wall(),
+        }
+    }
+
+    /// Draws `curves.png` from `metrics.jsonl` and the evaluations.
+    fn write_curves(&self) -> Result<(), LearnerError> {
+        let rows = crate::metrics::read_lines(&self.out.join("metrics.jsonl")).unwrap_or_default();
+        let window = 10usize;
+        let get = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or(0.0);
+        let xs: Vec<f64> = rows.iter().map(|r| get(r, "online_steps")).collect();
+        let rolling = |key: &str, scale: f64| -> Vec<(f64, f64)> {
+            let vals: Vec<f64> = rows
+                .iter()
+                .map(|r| match &r[key] {
+                    serde_json::Value::Bool(b) => f64::from(u8::from(*b)),
+                    v => v.as_f64().unwrap_or(0.0),
+                })
+                .collect();
+            (0..vals.len())
+                .map(|i| {
+                    let lo = i.saturating_sub(window - 1);
+                    let mean = vals[lo..=i].iter().sum::<f64>() / (i - lo + 1) as f64;
+                    (xs[i], mean * scale)
+                })
+                .collect()
+        };
+        let evals: Vec<(f64, f64)> = self
+            .state
+            .evals
+            .iter()
+            .map(|e| {
+                (
+                    e.online_steps as f64,
+                    e.successes as f64 / e.trials.max(1) as f64,
+                )
+            })
+            .collect();
+        let panels = [
+            Panel {
+                title: "success".into(),
+                x_label: "online steps".into(),
+                y_range: Some((0.0, 1.0)),
+                series: vec![
+                    Series {
+                        name: "train (10 ep)".into(),
+                        color: [60, 120, 230],
+                        points: rolling("success", 1.0),
+                    },
+                    Series {
+                        name: "eval x/30".into(),
+                        color: [220, 50, 50],
+                        points: evals,
+                    },
+                ],
+            },
+            Panel {
+                title: "intervention rate".into(),
+                x_label: "online steps".into(),
+                y_range: Some((0.0, 1.0)),
+                series: vec![Series {
+                    name: "human steps (10 ep)".into(),
+                    color: [240, 120, 30],
+                    points: rolling("intervention_rate", 1.0),
+                }],
+            },
+        ];
+        plot::write_png(&self.out.join("curves.png"), &panels).map_err(|e| LearnerError::Io {
+            what: "write curves.png".into(),
+            source: e,
+        })
+    }
+}

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The main job on a fresh machine: set-up (idempotent), build, run.
-# Until the learner lands, the default job records scripted-expert
-# demonstrations of cube-pick and renders the first one as a GIF.
+# The default job trains EXPO-FT on the built-in cube-pick task
+# (configs/train-cube-pick.toml): demos -> SFT -> online RL with simulated
+# interventions -> 30-trial evaluations. A second run resumes (or, once
+# finished, just reports); pass other `expo-ft train` flags through.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ./scripts/setup.sh
 # --all-targets: the same feature set as the tests, so one build serves both commands.
 cargo build --workspace --all-targets
-out=${EXPO_FT_OUT:-runs/default}
-./target/debug/expo-ft collect-demos --task cube-pick --episodes 10 --out "$out/demos"
-./target/debug/expo-ft render "$out/demos/episodes/00000000.ep" --out "$out/demo-0.gif"
-echo "episodes: $out/demos (format: docs/episode-store.md); animation: $out/demo-0.gif"
+out=${EXPO_FT_OUT:-runs/cube-pick}
+./target/debug/expo-ft train --config configs/train-cube-pick.toml --out "$out" --resume "$@"

@@ -17,7 +17,8 @@ pub struct TrainArgs {
     /// Run directory: replay, checkpoint, metrics, curves.
     #[arg(long, default_value = "runs/cube-pick")]
     pub out: PathBuf,
-    /// Continue the run in --out from its checkpoint (its own config wins).
+    /// Continue the run in --out from its checkpoint (its own config wins);
+    /// starts fresh when --out holds no checkpoint yet.
     #[arg(long)]
     pub resume: bool,
     /// Override the config's seed.
@@ -94,12 +95,16 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu)?;
     let state = checkpoint::load(&dir, &mut agent)?;
-    let (successes, mean_len) = evaluate(&mut agent, &mut env, args.trials, args.base_only)?;
+    let out = evaluate(&mut agent, &mut env, args.trials, args.base_only)?;
     println!(
-        "{successes}/{} successes ({} policy, checkpoint at {} online steps, mean length {mean_len:.1} steps)",
+        "{}/{} successes ({} policy, checkpoint at {} online steps, mean length {:.1} steps, \
+         mean best progress {:.2} of 4)",
+        out.successes,
         args.trials,
         if args.base_only { "base" } else { "EXPO-FT" },
-        state.online_steps
+        state.online_steps,
+        out.mean_length,
+        out.mean_progress
     );
     Ok(())
 }

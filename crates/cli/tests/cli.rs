@@ -119,3 +119,85 @@ fn bad_config_and_bad_arguments_are_clear_errors() {
     assert!(!ok);
     assert!(text.contains("missing.ep"), "{text}");
 }
+
+#[test]
+fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        r#"
+[task]
+image_size = 16
+time_limit = 40
+[demos]
+episodes = 2
+[sft]
+steps = 2
+[online]
+steps = 40
+schedule = { kind = "per-episode", rounds = 1 }
+[eval]
+trials = 2
+every = 40
+[agent]
+horizon = 4
+replan = 4
+num_samples = 2
+utd = 1
+batch_size = 4
+flow_steps = 2
+critic = { members = 2, hidden = [8] }
+edit = { hidden = [8] }
+critic_encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } }
+base = { horizon = 4, hidden = [8], encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } } }
+"#,
+    )
+    .unwrap();
+    let out = tmp.path().join("run");
+    let args = [
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    let (ok, text) = expo_ft(&args);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("SFT policy:") && text.contains("/2"),
+        "{text}"
+    );
+    for f in [
+        "metrics.jsonl",
+        "evals.jsonl",
+        "curves.png",
+        "checkpoint/state.json",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let png = std::fs::read(out.join("curves.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    // A second run without --resume is refused; with it, the finished run reports.
+    let (ok, text) = expo_ft(&args);
+    assert!(!ok && text.contains("--resume"), "{text}");
+    let mut resume = args.to_vec();
+    resume.push("--resume");
+    let (ok, text) = expo_ft(&resume);
+    assert!(ok, "{text}");
+    assert!(text.contains("40 steps"), "{text}");
+
+    let (ok, text) = expo_ft(&[
+        "eval",
+        "--checkpoint",
+        out.join("checkpoint").to_str().unwrap(),
+        "--trials",
+        "2",
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("/2 successes"), "{text}");
+    let (ok, text) = expo_ft(&["eval", "--checkpoint", tmp.path().to_str().unwrap()]);
+    assert!(!ok && text.contains("holds no checkpoint"), "{text}");
+}

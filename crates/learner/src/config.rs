@@ -80,7 +80,7 @@ impl Default for OnlineConfig {
     fn default() -> Self {
         Self {
             steps: 10_000,
-            schedule: Schedule::PerEpisode { rounds: 3 },
+            schedule: Schedule::PerStep { every: 40 },
             stop_when_perfect: false,
         }
     }
@@ -152,5 +152,46 @@ impl TrainConfig {
             }
             _ => Ok(()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_preset_is_the_default() {
+        let text = include_str!("../../../configs/train-cube-pick.toml");
+        assert_eq!(
+            TrainConfig::from_toml(text).unwrap(),
+            TrainConfig::default()
+        );
+    }
+
+    #[test]
+    fn a_saved_config_reads_back_equal() {
+        let cfg = TrainConfig::default();
+        assert_eq!(
+            TrainConfig::from_toml(&cfg.to_toml().unwrap()).unwrap(),
+            cfg
+        );
+    }
+
+    #[test]
+    fn inconsistent_or_unknown_fields_are_named() {
+        let err = TrainConfig::from_toml("[agent]\nreplan = 9\n").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("replan (C = 9) must not exceed horizon (H = 8)"),
+            "{err}"
+        );
+        let err = TrainConfig::from_toml("[online]\nstepz = 5\n").unwrap_err();
+        assert!(err.to_string().contains("stepz"), "{err}");
+        let err =
+            TrainConfig::from_toml("[online]\nschedule = { kind = \"per-step\", every = 0 }\n")
+                .unwrap_err();
+        assert!(err.to_string().contains("at least 1"), "{err}");
+        let err = TrainConfig::from_toml("[task]\nimage_size = 500\n").unwrap_err();
+        assert!(err.to_string().contains("500x500"), "{err}");
     }
 }

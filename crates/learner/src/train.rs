@@ -49,6 +49,8 @@ pub struct EvalRecord {
     pub successes: usize,
     pub trials: usize,
     pub mean_length: f64,
+    /// Mean best task progress (see [`EvalOutcome::mean_progress`]).
+    pub mean_progress: f64,
     /// `sft` (base policy alone) or `expo-ft` (OTF with edits).
     pub policy: String,
     pub wall_s: f64,
@@ -145,18 +147,31 @@ fn sample_batch(
     ChunkBatch::from_transitions(&transitions, cameras, Device::Cpu)
 }
 
-/// Runs `trials` evaluation episodes without interventions.
+/// What an evaluation measured.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EvalOutcome {
+    pub successes: usize,
+    pub mean_length: f64,
+    /// Mean over trials of the best task progress reached (0 far from the
+    /// cube, 1 above it, 2 down at grasp height, 3 holding, 4 lifted): how
+    /// far the failures got.
+    pub mean_progress: f64,
+}
+
+/// Runs `trials` evaluation episodes without interventions, on the fixed
+/// evaluation seeds.
 pub fn evaluate(
     agent: &mut ExpoFt,
     env: &mut CubePick,
     trials: usize,
     base_only: bool,
-) -> Result<(usize, f64), LearnerError> {
+) -> Result<EvalOutcome, LearnerError> {
     let c = agent.config().replan;
     let a = env.action_spec().dim();
-    let (mut successes, mut steps) = (0, 0usize);
+    let (mut successes, mut steps, mut progress) = (0, 0usize, 0.0f64);
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
+        let mut best = 0.0f32;
         'episode: loop {
             let chunk = if base_only {
                 agent.act_base(&obs)?
@@ -167,14 +182,21 @@ pub fn evaluate(
                 let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;
                 steps += 1;
                 obs = t.observation;
+                best = best.max(expo_sim::intervention::progress(env.state(), env.config()));
                 if t.terminated || t.truncated {
                     successes += usize::from(t.success);
+                    progress += f64::from(best);
                     break 'episode;
                 }
             }
         }
     }
-    Ok((successes, steps as f64 / trials.max(1) as f64))
+    let n = trials.max(1) as f64;
+    Ok(EvalOutcome {
+        successes,
+        mean_length: steps as f64 / n,
+        mean_progress: progress / n,
+    })
 }
 
 pub struct Trainer {
@@ -194,7 +216,8 @@ pub struct Trainer {
 
 impl Trainer {
     /// Opens a run directory: fresh (refusing one that already holds a
-    /// checkpoint) or, with `resume`, from its checkpoint.
+    /// checkpoint) or, with `resume`, from its checkpoint when it has one
+    /// (and fresh when it has none, so `--resume` is always safe to pass).
     pub fn open(
         cfg: TrainConfig,
         out: &Path,
@@ -321,7 +344,9 @@ impl Trainer {
         while self.buffer.num_episodes(SampleFrom::Demonstrations) < want {
             if attempt > 20 * want as u64 {
                 return Err(LearnerError::Config(format!(
-                    "the expert failed too often to record {want} demonstrations; lower demos.noise"
+                    "the expert failed {attempt} attempts at recording {want} demonstrations: \
+                     lower demos.noise ({}) or raise task.time_limit ({} ticks)",
+                    self.cfg.demos.noise, self.cfg.task.time_limit
                 )));
             }
             let seed = mix(self.cfg.seed, STREAM_DEMO, attempt);
@@ -380,17 +405,19 @@ impl Trainer {
             b.finish_and_clear();
         }
         self.agent.sync_base_target()?;
-        let (successes, mean_length) = evaluate(
+        let out = evaluate(
             &mut self.agent,
             &mut self.eval_env,
             self.cfg.eval.trials,
             true,
         )?;
+        let successes = out.successes;
         let rec = EvalRecord {
             online_steps: 0,
             successes,
             trials: self.cfg.eval.trials,
-            mean_length,
+            mean_length: out.mean_length,
+            mean_progress: out.mean_progress,
             policy: "sft".into(),
             wall_s: self.wall(),
         };
@@ -597,8 +624,8 @@ impl Trainer {
             return Ok(false);
         }
         let trials = self.cfg.eval.trials;
-        let (successes, mean_length) =
-            evaluate(&mut self.agent, &mut self.eval_env, trials, false)?;
+        let out = evaluate(&mut self.agent, &mut self.eval_env, trials, false)?;
+        let successes = out.successes;
         self.say(format!(
             "eval at {} online steps ({:.1} robot minutes): {successes}/{trials}",
             self.state.online_steps,
@@ -611,7 +638,8 @@ impl Trainer {
             online_steps: self.state.online_steps,
             successes,
             trials,
-            mean_length,
+            mean_length: out.mean_length,
+            mean_progress: out.mean_progress,
             policy: "expo-ft".into(),
             wall_s: self.wall(),
         };

@@ -60,6 +60,20 @@ pub struct EncoderConfig {
     pub max_groups: i64,
     /// Width of the output features.
     pub out_dim: i64,
+    /// How the last feature map becomes a vector before the head.
+    pub pooling: Pooling,
+}
+
+/// Reduction of the final `[B, C, h, w]` feature map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pooling {
+    /// Global average: `[B, C]`. Translation-invariant; forgets *where*.
+    Average,
+    /// Spatial softmax keypoints plus the average: per channel the expected
+    /// (x, y) under a softmax over positions, and the mean, `[B, 3C]`. Keeps
+    /// where things are, which picking an object needs.
+    SpatialSoftmax,
 }
 
 impl Default for EncoderConfig {
@@ -76,6 +90,7 @@ impl Default for EncoderConfig {
             stem_pool: false,
             max_groups: 8,
             out_dim: 64,
+            pooling: Pooling::SpatialSoftmax,
         }
     }
 }
@@ -94,6 +109,7 @@ impl EncoderConfig {
             stem_pool: true,
             max_groups: 8,
             out_dim: 512,
+            pooling: Pooling::Average,
         }
     }
 
@@ -219,6 +235,25 @@ pub struct ResNetEncoder {
     head: nn::Linear,
     head_norm: nn::LayerNorm,
     out_dim: i64,
+    pooling: Pooling,
+}
+
+/// Per channel: softmax over the `h*w` positions, then the expected x and y
+/// (in [-1, 1]) and the plain mean: `[B, C, h, w] -> [B, 3C]`.
+pub fn spatial_softmax(h: &Tensor) -> Tensor {
+    let size = h.size();
+    let (b, c, hh, ww) = (size[0], size[1], size[2], size[3]);
+    let flat = h.view([b, c, hh * ww]);
+    let attn = flat.softmax(-1, h.kind());
+    let opts = (h.kind(), h.device());
+    let ys = Tensor::linspace(-1.0, 1.0, hh, opts);
+    let xs = Tensor::linspace(-1.0, 1.0, ww, opts);
+    let grid_y = ys.view([hh, 1]).expand([hh, ww], false).reshape([hh * ww]);
+    let grid_x = xs.view([1, ww]).expand([hh, ww], false).reshape([hh * ww]);
+    let ex = (&attn * grid_x).sum_dim_intlist([-1i64].as_slice(), false, None);
+    let ey = (&attn * grid_y).sum_dim_intlist([-1i64].as_slice(), false, None);
+    let mean = flat.mean_dim([-1i64].as_slice(), false, None);
+    Tensor::cat(&[ex, ey, mean], 1)
 }
 
 impl ResNetEncoder {
@@ -247,14 +282,19 @@ impl ResNetEncoder {
             }
         }
         let head_path = path / "head";
+        let pooled_dim = match config.pooling {
+            Pooling::Average => c_in,
+            Pooling::SpatialSoftmax => 3 * c_in,
+        };
         Ok(Self {
             stem,
             stem_norm,
             stem_pool: config.stem_pool,
             blocks,
-            head: torch_linear(&(&head_path / "linear"), c_in, config.out_dim),
+            head: torch_linear(&(&head_path / "linear"), pooled_dim, config.out_dim),
             head_norm: layer_norm(&(&head_path / "norm"), config.out_dim),
             out_dim: config.out_dim,
+            pooling: config.pooling,
         })
     }
 
@@ -289,7 +329,10 @@ impl ResNetEncoder {
         for block in &self.blocks {
             h = block.forward(&h);
         }
-        let pooled = h.mean_dim([2i64, 3].as_slice(), false, None);
+        let pooled = match self.pooling {
+            Pooling::Average => h.mean_dim([2i64, 3].as_slice(), false, None),
+            Pooling::SpatialSoftmax => spatial_softmax(&h),
+        };
         Ok(self.head_norm.forward(&self.head.forward(&pooled)).tanh())
     }
 }

@@ -28,7 +28,9 @@ pub mod polyak;
 pub mod tanh_gaussian;
 pub mod temperature;
 
-pub use encoder::{EncoderConfig, ObsEncoder, ObsEncoderConfig, ResNetEncoder};
+pub use encoder::{
+    spatial_softmax, EncoderConfig, ObsEncoder, ObsEncoderConfig, Pooling, ResNetEncoder,
+};
 pub use ensemble::{EnsembleConfig, EnsembleMlp};
 pub use error::NetsError;
 pub use flow::{FlowConfig, FlowPolicy};

@@ -50,7 +50,8 @@ fn default_encoder_maps_64x64_images_into_the_open_unit_interval() {
         vars["enc.stage1.block0.conv1.weight"].size(),
         vec![32, 16, 3, 3]
     );
-    assert_eq!(vars["enc.head.linear.weight"].size(), vec![64, 32]);
+    // Spatial-softmax pooling: x, y and mean of each of the 32 channels.
+    assert_eq!(vars["enc.head.linear.weight"].size(), vec![64, 96]);
 }
 
 #[test]
@@ -204,4 +205,18 @@ fn group_count_is_the_largest_divisor_up_to_the_cap() {
     assert_eq!(group_count(7, 8), 7);
     assert_eq!(group_count(9, 8), 3);
     assert_eq!(group_count(16, 1), 1);
+}
+
+#[test]
+fn spatial_softmax_finds_where_a_channel_peaks() {
+    // One channel, 5x5, a sharp peak at row 0, column 4: top right.
+    let mut v = vec![0.0f32; 25];
+    v[4] = 50.0;
+    let h = Tensor::from_slice(&v).view([1, 1, 5, 5]);
+    let out = expo_nets::spatial_softmax(&h);
+    assert_eq!(out.size(), vec![1, 3]);
+    let got: Vec<f32> = Vec::try_from(&out.view([-1])).unwrap();
+    assert!((got[0] - 1.0).abs() < 1e-4, "x {got:?}");
+    assert!((got[1] + 1.0).abs() < 1e-4, "y {got:?}");
+    assert!((got[2] - 2.0).abs() < 1e-5, "mean {got:?}");
 }

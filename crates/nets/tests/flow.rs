@@ -22,6 +22,9 @@ fn tiny_config() -> FlowConfig {
                 filters: 4,
                 stem_stride: 1,
                 out_dim: 8,
+                // The fit thresholds below were calibrated over 16 seeds
+                // with average pooling.
+                pooling: expo_nets::Pooling::Average,
                 ..Default::default()
             },
             proprio_dim_out: 8,

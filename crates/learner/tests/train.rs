@@ -1,0 +1,177 @@
+//! The training loop on tiny configurations: refusal of an existing run,
+//! checkpoint round trip, exact resume, and learning on an easy task.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+
+use expo_algos::expo_ft::{ExpoFt, Layout};
+use expo_core::Env;
+use expo_learner::metrics::read_lines;
+use expo_learner::{checkpoint, evaluate, Limits, Schedule, TrainConfig, Trainer};
+use expo_sim::CubePick;
+use tch::Tensor;
+
+/// libtorch's random generator is global to the process: tests that train
+/// take turns, or their draws interleave and runs stop being reproducible.
+static TORCH: Mutex<()> = Mutex::new(());
+
+fn torch_lock() -> MutexGuard<'static, ()> {
+    TORCH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn tiny() -> TrainConfig {
+    let mut cfg = TrainConfig::default();
+    cfg.task.image_size = 16;
+    cfg.task.time_limit = 24;
+    cfg.demos.episodes = 2;
+    cfg.sft.steps = 3;
+    cfg.online.steps = 200;
+    cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
+    cfg.eval.trials = 1;
+    cfg.eval.every = 40;
+    let a = &mut cfg.agent;
+    a.horizon = 4;
+    a.replan = 4;
+    a.num_samples = 2;
+    a.utd = 2;
+    a.batch_size = 4;
+    a.flow_steps = 2;
+    a.critic.members = 2;
+    a.critic.hidden = vec![16];
+    a.edit.hidden = vec![16];
+    a.critic_encoder.image.filters = 4;
+    a.critic_encoder.image.out_dim = 8;
+    a.critic_encoder.proprio_dim_out = 8;
+    a.base.horizon = 4;
+    a.base.hidden = vec![16];
+    a.base.encoder = a.critic_encoder.clone();
+    cfg
+}
+
+fn vars(agent: &ExpoFt) -> HashMap<String, Tensor> {
+    let mut out = HashMap::new();
+    for (name, vs) in agent.var_stores() {
+        for (k, t) in vs.variables() {
+            out.insert(format!("{name}/{k}"), t);
+        }
+    }
+    out
+}
+
+#[test]
+fn an_existing_run_is_not_overwritten_without_resume() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    drop(t);
+    let err = Trainer::open(tiny(), dir.path(), false, false)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("--resume"), "{err}");
+}
+
+#[test]
+fn a_checkpoint_round_trip_is_bit_exact() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(2) }).unwrap();
+    let ckpt = checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
+    let cfg = checkpoint::load_config(&ckpt).unwrap();
+    assert_eq!(cfg, tiny());
+    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    // Another seed: every weight differs until the checkpoint is loaded.
+    let mut fresh = ExpoFt::new(cfg.agent.clone(), layout, 99, tch::Device::Cpu).unwrap();
+    let mut state = checkpoint::load(&ckpt, &mut fresh).unwrap();
+    assert!(state.wall_s > 0.0);
+    state.wall_s = t.state().wall_s; // the live state counts wall time separately
+    assert_eq!(&state, t.state());
+    let (a, b) = (vars(t.agent()), vars(&fresh));
+    assert_eq!(a.len(), b.len());
+    for (k, v) in &a {
+        assert!(v.equal(&b[k]), "{k} differs after the round trip");
+    }
+    for ((name, x), (_, y)) in t.agent().optimizers().iter().zip(fresh.optimizers().iter()) {
+        let ((sx, nx), (sy, ny)) = (x.state(), y.state());
+        assert_eq!(nx, ny, "optimiser {name} step count");
+        for (k, v) in &sx {
+            assert!(v.equal(&sy[k]), "optimiser {name} {k} differs");
+        }
+    }
+    let (ca, cb) = (t.agent().counters(), fresh.counters());
+    assert_eq!(ca.updates, cb.updates);
+    assert_eq!(ca.rng, cb.rng);
+}
+
+fn metric_lines(dir: &Path) -> Vec<serde_json::Value> {
+    read_lines(&dir.join("metrics.jsonl"))
+        .unwrap()
+        .into_iter()
+        .map(|mut v| {
+            v.as_object_mut().unwrap().remove("wall_s");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_continues_exactly_like_an_uninterrupted_one() {
+    let _torch = torch_lock();
+    let straight = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), straight.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(3) }).unwrap();
+    drop(t);
+
+    let paused = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), paused.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    drop(t);
+    // A new process: everything comes back from the run directory.
+    let mut t = Trainer::open(TrainConfig::default(), paused.path(), true, false).unwrap();
+    t.run(Limits { episodes: Some(2) }).unwrap();
+
+    let (a, b) = (metric_lines(straight.path()), metric_lines(paused.path()));
+    assert_eq!(a.len(), 3);
+    assert_eq!(
+        a, b,
+        "losses, Q statistics and outcomes after the resume differ"
+    );
+    assert!(a[2]["critic_loss"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn sft_on_an_easy_task_measurably_improves_the_policy() {
+    let _torch = torch_lock();
+    // Easy: the cube always at the same spot, the gripper starting above it.
+    let mut cfg = tiny();
+    cfg.task.workspace_half = 0.005;
+    cfg.task.time_limit = 40;
+    cfg.demos.episodes = 6;
+    cfg.sft.steps = 300;
+    cfg.agent.batch_size = 32;
+    cfg.agent.base.hidden = vec![128, 128];
+    cfg.eval.trials = 6;
+    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    let mut untrained = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu).unwrap();
+    let mut eval_env = CubePick::new(cfg.task.clone()).unwrap();
+    let before = evaluate(&mut untrained, &mut eval_env, cfg.eval.trials, true).unwrap();
+
+    cfg.online.steps = 0;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(cfg.clone(), dir.path(), false, false).unwrap();
+    let summary = t.run(Limits::default()).unwrap();
+    let after = summary.sft.unwrap();
+    // Progress (0 far away .. 4 lifted) at the end of each trial: the SFT
+    // policy gets much further than the untrained one.
+    assert!(
+        after.mean_progress > before.mean_progress + 0.25,
+        "progress before SFT {:.2}, after {:.2}",
+        before.mean_progress,
+        after.mean_progress
+    );
+    assert!(after.successes >= before.successes);
+}

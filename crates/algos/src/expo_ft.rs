@@ -56,7 +56,9 @@ pub struct ExpoFtConfig {
     /// Share of each critic batch drawn from demonstrations (RLPD-style);
     /// absent: uniform over all stored steps.
     pub demo_fraction: Option<f32>,
-    /// Train the base policy on successful episodes only.
+    /// Train the base policy on successful episodes only (its own batch
+    /// each round, drawn for [`BatchPurpose::Base`]); else on the critic's
+    /// last minibatch, i.e. on everything stored.
     pub base_successful_only: bool,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
@@ -319,6 +321,14 @@ impl Base {
         let chunks = self.policy.sample_n(&features, n, steps)?;
         Ok(chunks.narrow(1, 0, c as i64 * a))
     }
+}
+
+/// What a minibatch is drawn for: the caller decides where it comes from
+/// (the trainer draws `Base` batches from successful episodes only).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BatchPurpose {
+    Critic,
+    Base,
 }
 
 /// Names and sizes the networks are built for.
@@ -627,16 +637,18 @@ impl ExpoFt {
 
     /// One update round: `utd` critic minibatches, then on the last one a
     /// base step, an edit step and a temperature step. `sample` draws a
-    /// minibatch of chunk transitions given the agent's RNG.
+    /// minibatch of chunk transitions for a purpose, given the agent's RNG;
+    /// the base step asks for its own batch ([`BatchPurpose::Base`]) only
+    /// when `base_successful_only` is set.
     pub fn update<F>(&mut self, mut sample: F) -> Result<UpdateInfo, AgentError>
     where
-        F: FnMut(&mut ChaCha8Rng, usize) -> Result<ChunkBatch, AgentError>,
+        F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
     {
         self.reseed_torch();
         let mut sums = UpdateInfo::default();
         let mut last = None;
         for _ in 0..self.cfg.utd {
-            let batch = sample(&mut self.rng, self.cfg.batch_size)?;
+            let batch = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Critic)?;
             let (info, obs) = self.critic_step(&batch)?;
             sums.critic_loss += info.critic_loss;
             sums.q_mean += info.q_mean;
@@ -653,7 +665,13 @@ impl ExpoFt {
             ..UpdateInfo::default()
         };
         if let Some((batch, obs)) = last {
-            info.base_loss = self.base_step(&obs, &batch.base_actions)?;
+            info.base_loss = if self.cfg.base_successful_only {
+                let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?;
+                let base_obs = b.obs.augmented(&self.cfg.augment);
+                self.base_step(&base_obs, &b.base_actions)?
+            } else {
+                self.base_step(&obs, &batch.base_actions)?
+            };
             let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs)?;
             info.edit_loss = edit_loss;
             info.alpha = alpha;

@@ -135,3 +135,51 @@ fn acting_returns_c_actions_within_bounds() {
     let d2 = agent.act(&obs).unwrap();
     assert_ne!(d.chunk, d2.chunk);
 }
+
+/// A one-step batch of `n` copies of one transition with a 16x16 camera.
+fn tiny_batch(n: usize) -> expo_algos::expo_ft::ChunkBatch {
+    use expo_algos::expo_ft::{ChunkBatch, ObsTensors};
+    let obs = || ObsTensors {
+        images: vec![Tensor::rand(
+            [n as i64, 3, 16, 16],
+            (tch::Kind::Float, Device::Cpu),
+        )],
+        proprio: Tensor::zeros([n as i64, 3], (tch::Kind::Float, Device::Cpu)),
+    };
+    let col = |v: f32| Tensor::full([n as i64], v as f64, (tch::Kind::Float, Device::Cpu));
+    ChunkBatch {
+        obs: obs(),
+        next_obs: obs(),
+        actions: Tensor::zeros([n as i64, 4], (tch::Kind::Float, Device::Cpu)),
+        reward: col(0.0),
+        discount: col(0.98),
+        done: col(0.0),
+        base_actions: Tensor::zeros([n as i64, 8], (tch::Kind::Float, Device::Cpu)),
+    }
+}
+
+#[test]
+fn the_base_step_draws_its_own_batch_only_when_training_on_successes() {
+    use expo_algos::expo_ft::BatchPurpose;
+    for successful_only in [false, true] {
+        let mut cfg = tiny_config();
+        cfg.base_successful_only = successful_only;
+        let layout = Layout {
+            cameras: vec!["side".into()],
+            proprio_dim: 3,
+            action_dim: 2,
+        };
+        let mut agent = ExpoFt::new(cfg, layout, 0, Device::Cpu).unwrap();
+        let mut asked = Vec::new();
+        let info = agent
+            .update(|_, n, purpose| {
+                asked.push(purpose);
+                Ok(tiny_batch(n))
+            })
+            .unwrap();
+        let base_batches = asked.iter().filter(|p| **p == BatchPurpose::Base).count();
+        assert_eq!(base_batches, usize::from(successful_only));
+        assert_eq!(asked.len(), 2 + base_batches, "utd = 2 critic batches");
+        assert!(info.critic_loss.is_finite() && info.base_loss > 0.0);
+    }
+}

@@ -156,7 +156,7 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         Ok(())
     })?;
     let round = time(&mut || {
-        agent.update(|r, n| batch(r, n))?;
+        agent.update(|r, n, _| batch(r, n))?;
         Ok(())
     })?;
     println!(

@@ -15,7 +15,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use expo_algos::expo_ft::{ChunkBatch, ExpoFt, Layout, UpdateInfo};
+use expo_algos::expo_ft::{BatchPurpose, ChunkBatch, ExpoFt, Layout, UpdateInfo};
 use expo_algos::AgentError;
 use expo_core::{Action, Env, Episode, EpisodeKind, EpisodeMeta, Source, StepRecord};
 use expo_replay::{ChunkSpec, EpisodeStore, ReplayBuffer, SampleFrom, StoreHeader};
@@ -453,16 +453,12 @@ impl Trainer {
         let demo_fraction = self.cfg.agent.demo_fraction;
         let buffer = &self.buffer;
         for _ in 0..rounds {
-            let info = self.agent.update(|rng, n| {
-                sample_batch(
-                    buffer,
-                    &spec,
-                    SampleFrom::All,
-                    demo_fraction,
-                    &cameras,
-                    rng,
-                    n,
-                )
+            let info = self.agent.update(|rng, n, purpose| {
+                let from = match purpose {
+                    BatchPurpose::Critic => SampleFrom::All,
+                    BatchPurpose::Base => SampleFrom::SuccessfulOnly,
+                };
+                sample_batch(buffer, &spec, from, demo_fraction, &cameras, rng, n)
             })?;
             self.last_update = Some(info);
         }

@@ -41,6 +41,12 @@ enum Command {
     Train(train::TrainArgs),
     /// Evaluate a checkpoint over N trials without interventions.
     Eval(train::EvalArgs),
+    /// Redraw a run's curves.png from its metrics.jsonl and evals.jsonl.
+    Plot {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+    },
     /// Record scripted-expert demonstrations into an episode store.
     CollectDemos(demos::CollectArgs),
     /// Render a stored episode to an animated GIF (both cameras side by side).
@@ -55,6 +61,11 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),
+        Command::Plot { run } => {
+            expo_learner::write_curves(&run)?;
+            println!("wrote {}", run.join("curves.png").display());
+            Ok(())
+        }
         Command::CollectDemos(args) => demos::collect(&args),
         Command::Render(args) => media::render_episode(&args),
         Command::Bench(args) => bench::run(&args),

@@ -7,7 +7,7 @@ pub mod plot;
 pub mod train;
 
 pub use config::{Schedule, TrainConfig};
-pub use train::{evaluate, EvalOutcome, Limits, TrainSummary, Trainer};
+pub use train::{evaluate, write_curves, EvalOutcome, Limits, TrainSummary, Trainer};
 
 use thiserror::Error;
 

@@ -108,7 +108,12 @@ fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
 
 fn fmt_tick(v: f64) -> String {
     if v.abs() >= 1000.0 {
-        format!("{:.0}k", v / 1000.0)
+        let k = v / 1000.0;
+        if k.fract().abs() < 1e-9 {
+            format!("{k:.0}k")
+        } else {
+            format!("{k:.1}k")
+        }
     } else if v.fract().abs() < 1e-9 {
         format!("{v:.0}")
     } else {
@@ -234,6 +239,14 @@ pub fn write_png(path: &Path, panels: &[Panel]) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tick_labels_keep_their_fraction() {
+        assert_eq!(fmt_tick(2500.0), "2.5k");
+        assert_eq!(fmt_tick(10_000.0), "10k");
+        assert_eq!(fmt_tick(0.2), "0.2");
+        assert_eq!(fmt_tick(3.0), "3");
+    }
 
     #[test]
     fn ticks_are_round_and_cover_the_range() {

@@ -567,7 +567,8 @@ impl ExpoFt {
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         let (target, edited_share) = tch::no_grad(|| -> Result<(Tensor, f64), AgentError> {
             // The target encoder's features serve both the target Q-nets and
-            // the edit policy at s' (the online encoder trails them by Polyak).
+            // the edit policy at s' (the target encoder trails the online one by
+            // Polyak averaging, so the edit policy sees nearly its own features).
             let score_features = self.critic_target.features(&next)?;
             let base = self
                 .base_target

@@ -17,7 +17,7 @@ use expo_nets::{
 };
 use expo_replay::{ChunkSpec, ChunkTransition};
 use rand::seq::index::sample as sample_indices;
-use rand::{Rng, RngCore, SeedableRng};
+use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -731,12 +731,6 @@ impl ExpoFt {
             let chunk = self.base.propose(&t, 1, c, self.cfg.flow_steps, a)?;
             Ok(Vec::<f32>::try_from(&chunk.view([-1]))?)
         })
-    }
-
-    /// Draws a random u64 from the agent's RNG (for callers that need a
-    /// reproducible stream tied to the agent's state).
-    pub fn next_seed(&mut self) -> u64 {
-        self.rng.random()
     }
 
     /// Every network and optimiser, by file stem, for checkpoints.

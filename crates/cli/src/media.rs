@@ -122,16 +122,8 @@ pub fn compose(obs: &Observation, scale: u32, strip: [u8; 3]) -> Result<Image> {
 }
 
 pub fn write_png(path: &Path, image: &Image) -> Result<()> {
-    let file = File::create(path).with_context(|| format!("create {}", path.display()))?;
-    let mut enc = png::Encoder::new(BufWriter::new(file), image.width, image.height);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut w = enc
-        .write_header()
-        .with_context(|| format!("write {}", path.display()))?;
-    w.write_image_data(&image.data)
-        .with_context(|| format!("write {}", path.display()))?;
-    Ok(())
+    expo_learner::plot::write_rgb_png(path, image)
+        .with_context(|| format!("write {}", path.display()))
 }
 
 /// Writes frames of equal size as a looping GIF at `fps`.

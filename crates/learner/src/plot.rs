@@ -225,7 +225,11 @@ pub fn render(panels: &[Panel]) -> Image {
 
 /// Renders panels and writes a PNG.
 pub fn write_png(path: &Path, panels: &[Panel]) -> std::io::Result<()> {
-    let image = render(panels);
+    write_rgb_png(path, &render(panels))
+}
+
+/// Writes an RGB image as an 8-bit PNG.
+pub fn write_rgb_png(path: &Path, image: &Image) -> std::io::Result<()> {
     let file = BufWriter::new(File::create(path)?);
     let mut enc = png::Encoder::new(file, image.width, image.height);
     enc.set_color(png::ColorType::Rgb);

@@ -314,10 +314,6 @@ impl Trainer {
         &self.agent
     }
 
-    pub fn agent_mut(&mut self) -> &mut ExpoFt {
-        &mut self.agent
-    }
-
     pub fn state(&self) -> &TrainerState {
         &self.state
     }
@@ -669,7 +665,7 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
     let window = 10usize;
     let get = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or(0.0);
     let xs: Vec<f64> = rows.iter().map(|r| get(r, "online_steps")).collect();
-    let rolling = |key: &str, scale: f64| -> Vec<(f64, f64)> {
+    let rolling = |key: &str| -> Vec<(f64, f64)> {
         let vals: Vec<f64> = rows
             .iter()
             .map(|r| match &r[key] {
@@ -681,7 +677,7 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
             .map(|i| {
                 let lo = i.saturating_sub(window - 1);
                 let mean = vals[lo..=i].iter().sum::<f64>() / (i - lo + 1) as f64;
-                (xs[i], mean * scale)
+                (xs[i], mean)
             })
             .collect()
     };
@@ -704,7 +700,7 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
                 Series {
                     name: "train (10 ep)".into(),
                     color: [60, 120, 230],
-                    points: rolling("success", 1.0),
+                    points: rolling("success"),
                 },
                 Series {
                     name: "eval x/30".into(),
@@ -720,7 +716,7 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
             series: vec![Series {
                 name: "human steps (10 ep)".into(),
                 color: [240, 120, 30],
-                points: rolling("intervention_rate", 1.0),
+                points: rolling("intervention_rate"),
             }],
         },
     ];

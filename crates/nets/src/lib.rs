@@ -61,8 +61,16 @@ pub fn images_to_tensor(images: &[&Image], device: Device) -> Result<Tensor, Spe
                 got_w: image.width,
             });
         }
-        let checked = Image::new(image.height, image.width, image.data.clone())?;
-        bytes.extend_from_slice(&checked.data);
+        let expected = h as usize * w as usize * 3;
+        if image.data.len() != expected {
+            return Err(SpecError::ImageBuffer {
+                height: h,
+                width: w,
+                expected,
+                got: image.data.len(),
+            });
+        }
+        bytes.extend_from_slice(&image.data);
     }
     let hwc = Tensor::from_slice(&bytes).view([images.len() as i64, h as i64, w as i64, 3]);
     Ok(hwc

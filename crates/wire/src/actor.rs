@@ -1,0 +1,160 @@
+//! The actor route: our own typed, versioned messages between an actor (the
+//! control loop beside a robot or sim) and the learner server.
+//!
+//! Every frame is one msgpack map (`rmp_serde`, fields by name), externally
+//! tagged: `{"Hello": {...}}`. The first message on a connection is
+//! [`ActorMessage::Hello`]; the server answers [`ServerMessage::Welcome`] or
+//! an [`ServerMessage::Error`] and closes. Steps carry `(actor, episode,
+//! seq)` ids: `seq` counts steps from 0 within an episode, so a resend after
+//! a reconnect is recognised and dropped, and an [`ServerMessage::Ack`] says
+//! how many steps of an episode are durable on the server's disk.
+
+use expo_core::{Observation, StepRecord};
+use serde::{Deserialize, Serialize};
+
+use crate::error::WireError;
+
+/// Bumped on any change to these messages' fields or meaning.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Frames larger than this are refused (a 224x224 two-camera observation is
+/// ~300 KB; a batch of 64 such steps ~19 MB).
+pub const DEFAULT_MAX_FRAME: usize = 32 << 20;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ActorMessage {
+    /// First message: who is talking and what it was configured with.
+    Hello {
+        protocol: u32,
+        /// Fingerprint of the task and agent config the actor runs with;
+        /// the server refuses a mismatch.
+        fingerprint: String,
+        actor: String,
+    },
+    /// Asks for a chunk for `observation`; answered by a `Chunk` with the same `id`.
+    ChunkRequest { id: u64, observation: Observation },
+    /// Executed steps `first_seq .. first_seq + steps.len()` of an episode.
+    Steps {
+        episode: u64,
+        /// The seed the env was reset with (stored with the episode).
+        seed: u64,
+        first_seq: u64,
+        steps: Vec<StepRecord>,
+    },
+    /// The episode is over after `steps` steps; `final_observation` is the
+    /// observation after the last one.
+    EpisodeEnd {
+        episode: u64,
+        steps: u64,
+        outcome: Outcome,
+        final_observation: Observation,
+    },
+    /// Keepalive; answered by `Pong`.
+    Ping { nonce: u64 },
+}
+
+/// How an episode ended, as the actor saw it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Outcome {
+    Success,
+    Failure,
+    /// Cut short (time limit, e-stop, actor shutting down).
+    Truncated,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ServerMessage {
+    Welcome {
+        protocol: u32,
+        server: String,
+        /// Steps already durable per unfinished episode of this actor, so a
+        /// reconnecting actor resends only the rest: `(episode, steps)`.
+        durable: Vec<(u64, u64)>,
+    },
+    Chunk {
+        id: u64,
+        /// `C` actions of `action_dim` values, row-major.
+        actions: Vec<f32>,
+        action_dim: u32,
+        edited: bool,
+        q: f32,
+        infer_ms: f64,
+    },
+    /// The first `durable` steps of `episode` are on disk (fsynced).
+    Ack {
+        episode: u64,
+        durable: u64,
+    },
+    /// The server has stored the whole episode and closed it.
+    EpisodeStored {
+        episode: u64,
+        id: u64,
+    },
+    Pong {
+        nonce: u64,
+    },
+    Error {
+        code: ErrorCode,
+        message: String,
+        /// The server closes the connection after a fatal error.
+        fatal: bool,
+    },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ErrorCode {
+    Malformed,
+    UnknownMessage,
+    Version,
+    Fingerprint,
+    BadObservation,
+    BadStep,
+    OutOfOrder,
+    TooLarge,
+    Storage,
+    Internal,
+    Unauthorized,
+}
+
+fn encode<T: Serialize>(m: &T) -> Vec<u8> {
+    // Serialising our own message types into a Vec cannot fail.
+    rmp_serde::to_vec_named(m).unwrap_or_default()
+}
+
+fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], limit: usize) -> Result<T, WireError> {
+    if bytes.len() > limit {
+        return Err(WireError::TooLarge {
+            got: bytes.len(),
+            limit,
+        });
+    }
+    rmp_serde::from_slice(bytes).map_err(|e| WireError::Msgpack(e.to_string()))
+}
+
+impl ActorMessage {
+    pub fn encode(&self) -> Vec<u8> {
+        encode(self)
+    }
+
+    pub fn decode(bytes: &[u8], limit: usize) -> Result<Self, WireError> {
+        decode(bytes, limit)
+    }
+}
+
+impl ServerMessage {
+    pub fn encode(&self) -> Vec<u8> {
+        encode(self)
+    }
+
+    pub fn decode(bytes: &[u8], limit: usize) -> Result<Self, WireError> {
+        decode(bytes, limit)
+    }
+
+    pub fn error(code: ErrorCode, err: impl std::fmt::Display, fatal: bool) -> Self {
+        Self::Error {
+            code,
+            message: err.to_string(),
+            fatal,
+        }
+    }
+}

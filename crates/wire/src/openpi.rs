@@ -211,7 +211,7 @@ pub fn actions_reply(
     infer_ms: f64,
     prev_total_ms: Option<f64>,
 ) -> Result<Value, WireError> {
-    if dim == 0 || actions.len() % dim != 0 {
+    if dim == 0 || !actions.len().is_multiple_of(dim) {
         return Err(WireError::Array(format!(
             "{} action values do not split into rows of {dim}",
             actions.len()

@@ -60,6 +60,10 @@ pub struct ExpoFtConfig {
     /// each round, drawn for [`BatchPurpose::Base`]); else on the critic's
     /// last minibatch, i.e. on everything stored.
     pub base_successful_only: bool,
+    /// Base-policy (flow-matching) steps per update round. The paper takes
+    /// one; the first reuses the critic's last minibatch unless
+    /// `base_successful_only`, the others draw their own.
+    pub base_steps: usize,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
     pub edit: TanhGaussianConfig,
@@ -86,6 +90,7 @@ impl Default for ExpoFtConfig {
             flow_steps: 10,
             demo_fraction: None,
             base_successful_only: false,
+            base_steps: 1,
             critic: EnsembleConfig::default(),
             critic_encoder: ObsEncoderConfig::default(),
             edit: TanhGaussianConfig::default(),
@@ -101,6 +106,11 @@ impl ExpoFtConfig {
         let bad = |m: String| Err(AgentError::Config(m));
         if self.replan == 0 {
             return bad("replan (C) must be at least 1".into());
+        }
+        if self.base_steps == 0 {
+            return bad(
+                "base_steps must be at least 1 (base-policy steps per update round)".into(),
+            );
         }
         if self.replan > self.horizon {
             return bad(format!(
@@ -666,13 +676,17 @@ impl ExpoFt {
             ..UpdateInfo::default()
         };
         if let Some((batch, obs)) = last {
-            info.base_loss = if self.cfg.base_successful_only {
-                let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?;
-                let base_obs = b.obs.augmented(&self.cfg.augment);
-                self.base_step(&base_obs, &b.base_actions)?
-            } else {
-                self.base_step(&obs, &batch.base_actions)?
-            };
+            let mut base_loss = 0.0;
+            for i in 0..self.cfg.base_steps {
+                base_loss += if i == 0 && !self.cfg.base_successful_only {
+                    self.base_step(&obs, &batch.base_actions)?
+                } else {
+                    let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?;
+                    let base_obs = b.obs.augmented(&self.cfg.augment);
+                    self.base_step(&base_obs, &b.base_actions)?
+                };
+            }
+            info.base_loss = base_loss / self.cfg.base_steps as f64;
             let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs)?;
             info.edit_loss = edit_loss;
             info.alpha = alpha;

@@ -112,6 +112,7 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
             task: "cube-pick".into(),
             kind: EpisodeKind::Demonstration,
             seed: i,
+            actor: None,
         };
         buffer.insert(expo_sim::expert_episode(&mut env, &mut expert, meta)?)?;
     }

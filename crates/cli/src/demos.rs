@@ -98,6 +98,7 @@ pub fn collect(args: &CollectArgs) -> Result<()> {
             task: args.task.name().into(),
             kind: EpisodeKind::Demonstration,
             seed,
+            actor: None,
         };
         let episode = expert_episode(&mut env, &mut expert, meta)?;
         attempts += 1;

@@ -37,7 +37,7 @@ pub fn render_episode(args: &RenderArgs) -> Result<()> {
             steps,
             final_observation,
         }) => (meta, steps, Some(final_observation)),
-        EpisodeFile::Incomplete { meta, steps } => {
+        EpisodeFile::Incomplete { meta, steps, .. } => {
             eprintln!(
                 "note: episode {} is incomplete; rendering its {} steps",
                 meta.id,

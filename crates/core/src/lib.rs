@@ -10,5 +10,5 @@ mod types;
 pub use env::{Env, EnvError, Transition};
 pub use error::SpecError;
 pub use spec::{ActionSpec, CameraSpec, ObservationSpec, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE};
-pub use step::{Episode, EpisodeKind, EpisodeMeta, Source, StepRecord};
+pub use step::{ActorEpisode, Episode, EpisodeKind, EpisodeMeta, Source, StepRecord};
 pub use types::{Action, Image, Observation};

@@ -43,6 +43,17 @@ pub struct EpisodeMeta {
     pub kind: EpisodeKind,
     /// The seed passed to `Env::reset`.
     pub seed: u64,
+    /// For an episode a remote actor recorded: which actor, and its own
+    /// number for the episode (how a reconnecting actor finds it again).
+    /// Absent from files of episodes recorded in-process.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor: Option<ActorEpisode>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActorEpisode {
+    pub actor: String,
+    pub episode: u64,
 }
 
 /// A finished episode: its steps plus the observation after the last step

@@ -1,5 +1,6 @@
 //! The learner: the training loop, evaluation, checkpoints and metrics.
 
+pub mod actor;
 pub mod checkpoint;
 pub mod config;
 pub mod metrics;
@@ -21,6 +22,8 @@ pub enum LearnerError {
         what: String,
         source: std::io::Error,
     },
+    #[error("link to the learner: {0}")]
+    Link(String),
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error(transparent)]

@@ -12,20 +12,23 @@
 //! <run>/curves.png       success and intervention rate against online steps
 //! ```
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use expo_algos::expo_ft::{BatchPurpose, ChunkBatch, ExpoFt, Layout, UpdateInfo};
+use expo_algos::expo_ft::{BatchPurpose, ChunkBatch, Decision, ExpoFt, Layout, UpdateInfo};
 use expo_algos::AgentError;
-use expo_core::{Action, Env, Episode, EpisodeKind, EpisodeMeta, Source, StepRecord};
-use expo_replay::{ChunkSpec, EpisodeStore, ReplayBuffer, SampleFrom, StoreHeader};
-use expo_sim::{expert_episode, CubePick, ScriptedExpert, SimulatedHuman};
+use expo_core::{
+    Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, StepRecord,
+};
+use expo_replay::{ChunkSpec, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader};
+use expo_sim::{expert_episode, CubePick, ScriptedExpert};
 use indicatif::{ProgressBar, ProgressStyle};
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
+use crate::actor::{ActingStats, EpisodeEnd, EpisodeTicket, Link, SimActor};
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
@@ -86,6 +89,9 @@ pub struct TrainSummary {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpisodeMetrics {
     pub episode: u64,
+    /// The remote actor that recorded it (absent in-process).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor: Option<String>,
     pub online_steps: u64,
     /// Online steps as minutes of robot time at the control rate.
     pub robot_minutes: f64,
@@ -109,7 +115,7 @@ pub struct Limits {
     pub episodes: Option<u64>,
 }
 
-fn mix(seed: u64, stream: u64, index: u64) -> u64 {
+pub(crate) fn mix(seed: u64, stream: u64, index: u64) -> u64 {
     // splitmix64 of a combined key: decorrelated streams from one seed.
     let mut z = seed
         .wrapping_mul(0x9E37_79B9_7F4A_7C15)
@@ -121,9 +127,9 @@ fn mix(seed: u64, stream: u64, index: u64) -> u64 {
 }
 
 const STREAM_DEMO: u64 = 1;
-const STREAM_ONLINE: u64 = 2;
-const STREAM_HUMAN: u64 = 3;
-const STREAM_WATCH: u64 = 4;
+pub(crate) const STREAM_ONLINE: u64 = 2;
+pub(crate) const STREAM_HUMAN: u64 = 3;
+pub(crate) const STREAM_WATCH: u64 = 4;
 const STREAM_EXPERT: u64 = 5;
 
 /// Draws a minibatch of chunk transitions.
@@ -199,10 +205,15 @@ pub fn evaluate(
     })
 }
 
+/// The learner of one run: models, replay, schedule, evaluation,
+/// checkpoints and metrics. It is the [`Link`] its actors talk to; `run`
+/// joins it to a simulated actor in the same process.
 pub struct Trainer {
     cfg: TrainConfig,
     out: PathBuf,
-    env: CubePick,
+    /// The in-process actor, absent while an episode runs (it borrows the
+    /// trainer as its link).
+    actor: Option<SimActor>,
     eval_env: CubePick,
     agent: ExpoFt,
     buffer: ReplayBuffer,
@@ -212,6 +223,11 @@ pub struct Trainer {
     started: Instant,
     bar: Option<ProgressBar>,
     last_update: Option<UpdateInfo>,
+    /// Online episodes being recorded, by actor name.
+    open: BTreeMap<String, OpenEpisode>,
+    /// Limits of this process's `run`.
+    limits: Limits,
+    episodes_here: u64,
 }
 
 impl Trainer {
@@ -275,6 +291,7 @@ impl Trainer {
                 buffer.episodes().len() - state.buffer_episodes
             );
         }
+        let open = reopen_remote_episodes(&buffer)?;
         let metrics =
             MetricsLog::append(&out.join("metrics.jsonl")).map_err(|e| LearnerError::Io {
                 what: "open metrics.jsonl".into(),
@@ -294,10 +311,11 @@ impl Trainer {
             );
             bar
         });
+        let actor = SimActor::new(env, cfg.human.clone(), cfg.seed);
         Ok(Self {
             cfg,
             out: out.to_path_buf(),
-            env,
+            actor: Some(actor),
             eval_env,
             agent,
             buffer,
@@ -307,6 +325,9 @@ impl Trainer {
             started: Instant::now(),
             bar,
             last_update: None,
+            open,
+            limits: Limits::default(),
+            episodes_here: 0,
         })
     }
 
@@ -356,8 +377,14 @@ impl Trainer {
                 task: "cube-pick".into(),
                 kind: EpisodeKind::Demonstration,
                 seed,
+                actor: None,
             };
-            let episode = expert_episode(&mut self.env, &mut expert, meta)?;
+            let env = self
+                .actor
+                .as_mut()
+                .map(SimActor::env_mut)
+                .unwrap_or(&mut self.eval_env);
+            let episode = expert_episode(env, &mut expert, meta)?;
             if episode.success() {
                 self.buffer.insert(episode)?;
             }
@@ -447,100 +474,23 @@ impl Trainer {
         let spec = self.cfg.agent.chunk_spec();
         let cameras = self.agent.layout().cameras.clone();
         let demo_fraction = self.cfg.agent.demo_fraction;
+        let base_from = if self.cfg.agent.base_successful_only {
+            SampleFrom::SuccessfulOnly
+        } else {
+            SampleFrom::All
+        };
         let buffer = &self.buffer;
         for _ in 0..rounds {
             let info = self.agent.update(|rng, n, purpose| {
                 let from = match purpose {
                     BatchPurpose::Critic => SampleFrom::All,
-                    BatchPurpose::Base => SampleFrom::SuccessfulOnly,
+                    BatchPurpose::Base => base_from,
                 };
                 sample_batch(buffer, &spec, from, demo_fraction, &cameras, rng, n)
             })?;
             self.last_update = Some(info);
         }
         Ok(())
-    }
-
-    /// One online episode: OTF decisions every C steps, the simulated human
-    /// overriding steps when it intervenes, then the episode into the replay.
-    fn online_episode(&mut self) -> Result<EpisodeMetrics, LearnerError> {
-        let k = self.state.online_episodes;
-        let seed = mix(self.cfg.seed, STREAM_ONLINE, k);
-        let mut human =
-            SimulatedHuman::new(self.cfg.human.clone(), mix(self.cfg.seed, STREAM_HUMAN, k))?;
-        let mut watch_rng = ChaCha8Rng::seed_from_u64(mix(self.cfg.seed, STREAM_WATCH, k));
-        human.begin_episode(self.state.online_steps, &mut watch_rng);
-        let c = self.cfg.agent.replan;
-        let a = self.env.action_spec().dim();
-        let mut obs = self.env.reset(seed)?;
-        let mut steps: Vec<StepRecord> = Vec::new();
-        let (mut decisions, mut edited, mut q_sum) = (0usize, 0usize, 0.0f64);
-        let per_step = match self.cfg.online.schedule {
-            Schedule::PerStep { every } => Some(every as u64),
-            _ => None,
-        };
-        'episode: loop {
-            let d = self.agent.act(&obs)?;
-            decisions += 1;
-            edited += usize::from(d.edited);
-            q_sum += d.q as f64;
-            for i in 0..c {
-                let (action, source) = match human.tick(self.env.state(), self.env.config()) {
-                    Some(h) => (h, Source::Human),
-                    None => (
-                        Action::new(d.chunk[i * a..(i + 1) * a].to_vec()),
-                        Source::Policy,
-                    ),
-                };
-                let t = self.env.step(&action)?;
-                let done = t.terminated || t.truncated;
-                steps.push(StepRecord {
-                    observation: std::mem::replace(&mut obs, t.observation),
-                    action,
-                    source,
-                    reward: t.reward,
-                    terminated: t.terminated,
-                    truncated: t.truncated,
-                    success: t.success,
-                });
-                self.state.online_steps += 1;
-                if let Some(every) = per_step {
-                    if self.state.online_steps.is_multiple_of(every) {
-                        self.update_rounds(1)?;
-                    }
-                }
-                if done {
-                    break 'episode;
-                }
-            }
-        }
-        let episode = Episode {
-            meta: EpisodeMeta {
-                id: self.buffer.next_episode_id(),
-                task: "cube-pick".into(),
-                kind: EpisodeKind::Online,
-                seed,
-            },
-            steps,
-            final_observation: obs,
-        };
-        let metrics = EpisodeMetrics {
-            episode: k,
-            online_steps: self.state.online_steps,
-            robot_minutes: self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0,
-            success: episode.success(),
-            length: episode.len(),
-            intervention_rate: episode.intervention_rate(),
-            watched: human.watching(),
-            edited_share_acting: edited as f64 / decisions.max(1) as f64,
-            q_acting: q_sum / decisions.max(1) as f64,
-            updates: 0,
-            update: None,
-            wall_s: 0.0,
-        };
-        self.buffer.insert(episode)?;
-        self.state.online_episodes += 1;
-        Ok(metrics)
     }
 
     /// Runs (or continues) the whole training; returns the summary.
@@ -553,7 +503,22 @@ impl Trainer {
             bar.set_prefix("online");
             bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
         }
-        let mut episodes_here = 0u64;
+        self.limits = limits;
+        self.episodes_here = 0;
+        let mut actor = self.actor.take().ok_or_else(|| {
+            LearnerError::Link("the trainer's actor is busy: run is not reentrant".into())
+        })?;
+        let result = self.online_loop(&mut actor);
+        self.actor = Some(actor);
+        result?;
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+        self.write_curves()?;
+        Ok(self.summary())
+    }
+
+    fn online_loop(&mut self, actor: &mut SimActor) -> Result<(), LearnerError> {
         while self.state.phase == Phase::Online {
             if self.state.online_steps >= self.cfg.online.steps {
                 self.evaluate_now()?;
@@ -561,48 +526,52 @@ impl Trainer {
                 self.checkpoint()?;
                 break;
             }
-            let mut m = self.online_episode()?;
-            let k = self.state.online_episodes;
-            match self.cfg.online.schedule {
-                Schedule::PerEpisode { rounds } => self.update_rounds(rounds)?,
-                Schedule::EveryEpisodes { episodes, rounds }
-                    if k.is_multiple_of(episodes as u64) =>
-                {
-                    self.update_rounds(rounds)?
-                }
-                _ => {}
-            }
-            m.updates = self.agent.updates();
-            m.update = self.last_update.clone();
-            m.wall_s = self.wall();
-            self.metrics.write(&m).map_err(|e| LearnerError::Io {
-                what: "write metrics.jsonl".into(),
-                source: e,
-            })?;
-            if let Some(bar) = &self.bar {
-                bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
-            }
-            if self.state.online_steps >= self.state.next_eval_at {
-                while self.state.next_eval_at <= self.state.online_steps {
-                    self.state.next_eval_at += self.cfg.eval.every;
-                }
-                let perfect = self.evaluate_now()?;
-                if perfect && self.cfg.online.stop_when_perfect {
-                    self.state.phase = Phase::Done;
-                }
-            }
-            self.checkpoint()?;
-            self.write_curves()?;
-            episodes_here += 1;
-            if limits.episodes.is_some_and(|n| episodes_here >= n) {
+            actor.run_episode(self)?;
+            if self
+                .limits
+                .episodes
+                .is_some_and(|n| self.episodes_here >= n)
+            {
                 break;
             }
         }
-        if let Some(bar) = &self.bar {
-            bar.finish_and_clear();
+        Ok(())
+    }
+
+    /// After an episode is stored: the per-episode schedule, metrics,
+    /// evaluation when due, checkpoint and curves.
+    fn after_episode(&mut self, mut m: EpisodeMetrics) -> Result<(), LearnerError> {
+        let k = self.state.online_episodes;
+        match self.cfg.online.schedule {
+            Schedule::PerEpisode { rounds } => self.update_rounds(rounds)?,
+            Schedule::EveryEpisodes { episodes, rounds } if k.is_multiple_of(episodes as u64) => {
+                self.update_rounds(rounds)?
+            }
+            _ => {}
         }
+        m.updates = self.agent.updates();
+        m.update = self.last_update.clone();
+        m.wall_s = self.wall();
+        self.metrics.write(&m).map_err(|e| LearnerError::Io {
+            what: "write metrics.jsonl".into(),
+            source: e,
+        })?;
+        if let Some(bar) = &self.bar {
+            bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
+        }
+        if self.state.online_steps >= self.state.next_eval_at {
+            while self.state.next_eval_at <= self.state.online_steps {
+                self.state.next_eval_at += self.cfg.eval.every;
+            }
+            let perfect = self.evaluate_now()?;
+            if perfect && self.cfg.online.stop_when_perfect {
+                self.state.phase = Phase::Done;
+            }
+        }
+        self.checkpoint()?;
         self.write_curves()?;
-        Ok(self.summary())
+        self.episodes_here += 1;
+        Ok(())
     }
 
     /// Evaluates the current policy; true when every trial succeeded.
@@ -656,6 +625,228 @@ impl Trainer {
 
     fn write_curves(&self) -> Result<(), LearnerError> {
         write_curves(&self.out)
+    }
+}
+
+/// The actor name of episodes recorded in-process.
+pub const LOCAL_ACTOR: &str = "local";
+
+/// An online episode being recorded: written to the store step by step
+/// (the file is created with the first step), held in memory for the
+/// replay buffer once it ends.
+struct OpenEpisode {
+    actor_episode: Option<u64>,
+    seed: u64,
+    id: Option<u64>,
+    writer: Option<EpisodeWriter>,
+    steps: Vec<StepRecord>,
+}
+
+/// Incomplete online episodes of remote actors, reopened so the actors can
+/// go on with them (or have them closed as truncated).
+fn reopen_remote_episodes(
+    buffer: &ReplayBuffer,
+) -> Result<BTreeMap<String, OpenEpisode>, LearnerError> {
+    let mut open = BTreeMap::new();
+    for &id in buffer.skipped_incomplete() {
+        let (writer, meta, steps) = buffer.reopen(id)?;
+        let Some(actor) = meta.actor.clone() else {
+            continue; // an in-process episode cut by a crash: the run redoes it
+        };
+        if meta.kind != EpisodeKind::Online {
+            continue;
+        }
+        open.insert(
+            actor.actor,
+            OpenEpisode {
+                actor_episode: Some(actor.episode),
+                seed: meta.seed,
+                id: Some(id),
+                writer: Some(writer),
+                steps,
+            },
+        );
+    }
+    Ok(open)
+}
+
+/// The learner's side of the actor route, by actor name: what the server
+/// calls for remote actors and [`Link`] for the in-process one.
+impl Trainer {
+    /// Starts `actor`'s next episode; an episode it left open is closed as
+    /// truncated first. `actor_episode` is the actor's own number for it
+    /// (remote actors; stored with the episode).
+    pub fn begin_episode_for(
+        &mut self,
+        actor: &str,
+        actor_episode: Option<u64>,
+        seed_of: &dyn Fn(u64) -> u64,
+    ) -> Result<EpisodeTicket, LearnerError> {
+        let index = actor_episode.unwrap_or(self.state.online_episodes);
+        let seed = seed_of(index);
+        if self.open.contains_key(actor) {
+            self.close_truncated(actor)?;
+        }
+        self.open.insert(
+            actor.to_string(),
+            OpenEpisode {
+                actor_episode,
+                seed,
+                id: None,
+                writer: None,
+                steps: Vec::new(),
+            },
+        );
+        Ok(EpisodeTicket {
+            index,
+            seed,
+            online_steps: self.state.online_steps,
+            replan: self.cfg.agent.replan,
+        })
+    }
+
+    /// `actor`'s open episode: its own number and the steps held.
+    pub fn open_episode(&self, actor: &str) -> Option<(Option<u64>, u64)> {
+        self.open
+            .get(actor)
+            .map(|e| (e.actor_episode, e.steps.len() as u64))
+    }
+
+    /// Appends one executed step to `actor`'s open episode (checked against
+    /// the task's specs, written to the store), then the per-step schedule.
+    pub fn record_for(&mut self, actor: &str, step: StepRecord) -> Result<(), LearnerError> {
+        let next_id = self.buffer.next_episode_id();
+        let ep = self.open.get_mut(actor).ok_or_else(|| {
+            LearnerError::Link(format!("actor {actor} sent a step outside an episode"))
+        })?;
+        if ep.writer.is_none() && ep.id.is_none() {
+            let id = self.buffer.reserve_id();
+            debug_assert_eq!(id, next_id);
+            let meta = EpisodeMeta {
+                id,
+                task: "cube-pick".into(),
+                kind: EpisodeKind::Online,
+                seed: ep.seed,
+                actor: ep.actor_episode.map(|episode| ActorEpisode {
+                    actor: actor.to_string(),
+                    episode,
+                }),
+            };
+            ep.writer = self.buffer.begin(meta)?;
+            ep.id = Some(id);
+        }
+        if let Some(w) = ep.writer.as_mut() {
+            w.append(&step)?;
+        }
+        ep.steps.push(step);
+        self.state.online_steps += 1;
+        if let Schedule::PerStep { every } = self.cfg.online.schedule {
+            if self.state.online_steps.is_multiple_of(every as u64) {
+                self.update_rounds(1)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Makes every step of `actor`'s open episode durable; returns how many
+    /// it holds.
+    pub fn sync_for(&mut self, actor: &str) -> Result<u64, LearnerError> {
+        let ep = self.open.get_mut(actor).ok_or_else(|| {
+            LearnerError::Link(format!("actor {actor} has no open episode to sync"))
+        })?;
+        if let Some(w) = ep.writer.as_mut() {
+            w.sync()?;
+        }
+        Ok(ep.steps.len() as u64)
+    }
+
+    /// Ends `actor`'s open episode: the store's end record, the replay
+    /// buffer, metrics, then [`Self::after_episode`]. Returns its store id.
+    pub fn end_episode_for(&mut self, actor: &str, end: EpisodeEnd) -> Result<u64, LearnerError> {
+        let ep = self.open.remove(actor).ok_or_else(|| {
+            LearnerError::Link(format!("actor {actor} ended an episode it never began"))
+        })?;
+        let id = ep.id.ok_or_else(|| {
+            LearnerError::Link(format!("actor {actor} ended an episode without steps"))
+        })?;
+        if let Some(w) = ep.writer {
+            w.finish(&end.final_observation)?;
+        }
+        let episode = Episode {
+            meta: EpisodeMeta {
+                id,
+                task: "cube-pick".into(),
+                kind: EpisodeKind::Online,
+                seed: ep.seed,
+                actor: ep.actor_episode.map(|episode| ActorEpisode {
+                    actor: actor.to_string(),
+                    episode,
+                }),
+            },
+            steps: ep.steps,
+            final_observation: end.final_observation,
+        };
+        let s = end.stats;
+        let metrics = EpisodeMetrics {
+            episode: self.state.online_episodes,
+            actor: (actor != LOCAL_ACTOR).then(|| actor.to_string()),
+            online_steps: self.state.online_steps,
+            robot_minutes: self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0,
+            success: episode.success(),
+            length: episode.len(),
+            intervention_rate: episode.intervention_rate(),
+            watched: s.watched,
+            edited_share_acting: s.edited as f64 / s.decisions.max(1) as f64,
+            q_acting: s.q_sum / s.decisions.max(1) as f64,
+            updates: 0,
+            update: None,
+            wall_s: 0.0,
+        };
+        // The writer made it durable (a buffer without a store has none).
+        self.buffer.insert_written(episode)?;
+        self.state.online_episodes += 1;
+        self.after_episode(metrics)?;
+        Ok(id)
+    }
+
+    /// Closes `actor`'s open episode as cut short (the actor died or began
+    /// another): every step it holds is kept, and the last step's
+    /// observation stands in for the one after it. An episode without steps
+    /// is dropped.
+    pub fn close_truncated(&mut self, actor: &str) -> Result<Option<u64>, LearnerError> {
+        let Some(ep) = self.open.get(actor) else {
+            return Ok(None);
+        };
+        let Some(last) = ep.steps.last() else {
+            self.open.remove(actor);
+            return Ok(None);
+        };
+        let end = EpisodeEnd {
+            final_observation: last.observation.clone(),
+            stats: ActingStats::default(),
+        };
+        self.end_episode_for(actor, end).map(Some)
+    }
+}
+
+impl Link for Trainer {
+    fn begin_episode(
+        &mut self,
+        seed_of: &dyn Fn(u64) -> u64,
+    ) -> Result<EpisodeTicket, LearnerError> {
+        self.begin_episode_for(LOCAL_ACTOR, None, seed_of)
+    }
+
+    fn decide(&mut self, obs: &Observation) -> Result<Decision, LearnerError> {
+        Ok(self.agent.act(obs)?)
+    }
+
+    fn record(&mut self, step: StepRecord) -> Result<(), LearnerError> {
+        self.record_for(LOCAL_ACTOR, step)
+    }
+
+    fn end_episode(&mut self, end: EpisodeEnd) -> Result<(), LearnerError> {
+        self.end_episode_for(LOCAL_ACTOR, end).map(|_| ())
     }
 }
 

@@ -27,12 +27,12 @@ use std::collections::BTreeSet;
 use std::fmt;
 use std::path::PathBuf;
 
-use expo_core::{Episode, EpisodeKind, Observation, Source, StepRecord};
+use expo_core::{Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::store::{EpisodeFile, EpisodeStore, StoreError, StoreHeader};
+use crate::store::{EpisodeFile, EpisodeStore, EpisodeWriter, StoreError, StoreHeader};
 
 /// What the buffer refuses, and why.
 #[derive(Debug, Error)]
@@ -48,6 +48,8 @@ pub enum BufferError {
         path: PathBuf,
         problem: EpisodeProblem,
     },
+    #[error("this replay buffer has no episode store to write to or reopen from")]
+    NoStore,
     #[error("cannot sample from {filter}: none of the {held} episodes in the buffer match")]
     NothingToSample { filter: SampleFrom, held: usize },
     #[error("demo_fraction is {fraction}, expected a share in [0, 1]")]
@@ -291,6 +293,50 @@ impl ReplayBuffer {
             check_against_store(store.header(), &episode)?;
             store.write_episode(&episode)?;
         }
+        self.push(episode);
+        Ok(())
+    }
+
+    /// Reserves the next episode id for an episode that will be written
+    /// step by step ([`Self::begin`]); later ids skip it.
+    pub fn reserve_id(&mut self) -> u64 {
+        let id = self.next_id;
+        self.next_id += 1;
+        id
+    }
+
+    /// Starts writing an episode to the store as it happens (none without a
+    /// store); finish it with the writer, then [`Self::insert_written`].
+    pub fn begin(&self, meta: EpisodeMeta) -> Result<Option<EpisodeWriter>, BufferError> {
+        match &self.store {
+            Some(store) => Ok(Some(store.begin(meta)?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Reopens an incomplete episode of the store (see [`EpisodeStore::reopen`]).
+    pub fn reopen(
+        &self,
+        id: u64,
+    ) -> Result<(EpisodeWriter, EpisodeMeta, Vec<StepRecord>), BufferError> {
+        match &self.store {
+            Some(store) => Ok(store.reopen(id)?),
+            None => Err(BufferError::NoStore),
+        }
+    }
+
+    /// Holds an episode that its writer already made durable in the store
+    /// (the same checks as [`Self::insert`], nothing written).
+    pub fn insert_written(&mut self, episode: Episode) -> Result<(), BufferError> {
+        self.check(&episode)
+            .map_err(|problem| BufferError::InvalidEpisode {
+                id: episode.meta.id,
+                problem,
+            })?;
+        if let Some(store) = &self.store {
+            check_against_store(store.header(), &episode)?;
+        }
+        self.skipped_incomplete.retain(|&id| id != episode.meta.id);
         self.push(episode);
         Ok(())
     }

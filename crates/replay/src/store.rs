@@ -12,7 +12,7 @@
 //! the offset.
 
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufWriter, Read, Write};
+use std::io::{self, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use expo_core::{
@@ -111,6 +111,8 @@ pub enum EpisodeFile {
     Incomplete {
         meta: EpisodeMeta,
         steps: Vec<StepRecord>,
+        /// Bytes of the intact prefix (a torn tail lies beyond it).
+        valid_len: u64,
     },
 }
 
@@ -280,6 +282,44 @@ impl EpisodeStore {
         w.finish(&episode.final_observation)
     }
 
+    /// Reopens an incomplete episode file to go on appending to it: cuts a
+    /// torn tail off, then returns a writer positioned after the last intact
+    /// record with the episode's meta and steps so far. A complete file is
+    /// refused (it is never written again).
+    pub fn reopen(
+        &self,
+        id: u64,
+    ) -> Result<(EpisodeWriter, EpisodeMeta, Vec<StepRecord>), StoreError> {
+        let path = self.episode_path(id);
+        let (meta, steps, valid_len) = match read_episode_file(&path)? {
+            EpisodeFile::Complete(_) => return Err(StoreError::Exists { id, path }),
+            EpisodeFile::Incomplete {
+                meta,
+                steps,
+                valid_len,
+            } => (meta, steps, valid_len),
+        };
+        let file = OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .map_err(io_err("open", &path))?;
+        file.set_len(valid_len)
+            .and_then(|_| file.sync_data())
+            .map_err(io_err("truncate", &path))?;
+        let mut file = file;
+        file.seek(SeekFrom::End(0)).map_err(io_err("seek", &path))?;
+        let writer = EpisodeWriter {
+            file: BufWriter::new(file),
+            path,
+            dir: self.dir.join(EPISODE_DIR),
+            observation_spec: self.header.observation_spec.clone(),
+            action_spec: self.header.action_spec.clone(),
+            id,
+            steps: steps.len(),
+        };
+        Ok((writer, meta, steps))
+    }
+
     pub fn read(&self, id: u64) -> Result<EpisodeFile, StoreError> {
         read_episode_file(&self.episode_path(id))
     }
@@ -358,6 +398,10 @@ impl EpisodeWriter {
 
     pub fn steps(&self) -> usize {
         self.steps
+    }
+
+    pub fn id(&self) -> u64 {
+        self.id
     }
 
     /// Writes the end record and makes the whole episode durable.
@@ -443,7 +487,11 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeFile, StoreError> {
         offset = start + len as usize;
     }
     match meta {
-        Some(meta) => Ok(EpisodeFile::Incomplete { meta, steps }),
+        Some(meta) => Ok(EpisodeFile::Incomplete {
+            meta,
+            steps,
+            valid_len: offset as u64,
+        }),
         None => Err(corrupt(0, "no Begin record".into())),
     }
 }

@@ -85,6 +85,7 @@ fn episode(id: u64, kind: EpisodeKind, len: usize, ending: Ending) -> Episode {
             task: "test".into(),
             kind,
             seed: 40 + id,
+            actor: None,
         },
         steps,
         final_observation: obs(200),

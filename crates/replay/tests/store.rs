@@ -56,6 +56,7 @@ fn episode(id: u64, len: usize) -> Episode {
             task: "test".into(),
             kind: EpisodeKind::Online,
             seed: 40 + id,
+            actor: None,
         },
         steps,
         final_observation: obs(200),
@@ -90,7 +91,7 @@ fn an_unfinished_episode_reads_back_incomplete_with_its_steps() {
     w.sync().unwrap();
     drop(w); // the process "dies" here: no End record
     match store.read(3).unwrap() {
-        EpisodeFile::Incomplete { meta, steps } => {
+        EpisodeFile::Incomplete { meta, steps, .. } => {
             assert_eq!(meta, e.meta);
             assert_eq!(steps, e.steps[..4].to_vec());
         }

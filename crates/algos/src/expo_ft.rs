@@ -60,9 +60,12 @@ pub struct ExpoFtConfig {
     /// each round, drawn for [`BatchPurpose::Base`]); else on the critic's
     /// last minibatch, i.e. on everything stored.
     pub base_successful_only: bool,
-    /// Base-policy (flow-matching) steps per update round. The paper takes
-    /// one; the first reuses the critic's last minibatch unless
-    /// `base_successful_only`, the others draw their own.
+    /// Base-policy (flow-matching) steps per update round; the first reuses
+    /// the critic's last minibatch unless `base_successful_only`, the others
+    /// draw their own. The paper takes one step (its pi0.5 starts from a
+    /// strong prior); our small flow policy, finetuned from 10 demos, learns
+    /// from the online data much faster with 8 (cube-pick seed 1: 27/30 at
+    /// 5k online steps against 19/30 with one), for ~1 s more per round.
     pub base_steps: usize,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
@@ -90,7 +93,7 @@ impl Default for ExpoFtConfig {
             flow_steps: 10,
             demo_fraction: None,
             base_successful_only: false,
-            base_steps: 1,
+            base_steps: 8,
             critic: EnsembleConfig::default(),
             critic_encoder: ObsEncoderConfig::default(),
             edit: TanhGaussianConfig::default(),

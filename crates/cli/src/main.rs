@@ -3,6 +3,7 @@
 mod bench;
 mod demos;
 mod media;
+mod net;
 mod train;
 
 use std::path::PathBuf;
@@ -39,6 +40,10 @@ impl Task {
 enum Command {
     /// Train EXPO-FT: demos -> SFT -> online RL with interventions -> evaluations.
     Train(train::TrainArgs),
+    /// The learner as a server: remote actors on /actor, openpi clients on /.
+    Serve(net::ServeArgs),
+    /// A simulated actor that trains against `expo-ft serve`.
+    Act(net::ActArgs),
     /// Evaluate a checkpoint over N trials without interventions.
     Eval(train::EvalArgs),
     /// Redraw a run's curves.png from its metrics.jsonl and evals.jsonl.
@@ -60,6 +65,8 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train::train(&args),
+        Command::Serve(args) => net::serve(&args),
+        Command::Act(args) => net::act(&args),
         Command::Eval(args) => train::eval(&args),
         Command::Plot { run } => {
             expo_learner::write_curves(&run)?;

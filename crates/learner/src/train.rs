@@ -495,14 +495,7 @@ impl Trainer {
 
     /// Runs (or continues) the whole training; returns the summary.
     pub fn run(&mut self, limits: Limits) -> Result<TrainSummary, LearnerError> {
-        self.collect_demos()?;
-        if self.state.phase == Phase::Sft {
-            self.sft()?;
-        }
-        if let Some(bar) = &self.bar {
-            bar.set_prefix("online");
-            bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
-        }
+        self.prepare()?;
         self.limits = limits;
         self.episodes_here = 0;
         let mut actor = self.actor.take().ok_or_else(|| {
@@ -511,6 +504,36 @@ impl Trainer {
         let result = self.online_loop(&mut actor);
         self.actor = Some(actor);
         result?;
+        self.finish()
+    }
+
+    /// Demonstrations and SFT, unless the run is past them: what comes
+    /// before the first online episode.
+    pub fn prepare(&mut self) -> Result<(), LearnerError> {
+        self.collect_demos()?;
+        if self.state.phase == Phase::Sft {
+            self.sft()?;
+        }
+        if let Some(bar) = &self.bar {
+            bar.set_prefix("online");
+            bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
+        }
+        Ok(())
+    }
+
+    /// Ends the run once the online budget is spent (with a last
+    /// evaluation and checkpoint); true when the run is done.
+    pub fn done_or_finish(&mut self) -> Result<bool, LearnerError> {
+        if self.state.phase == Phase::Online && self.state.online_steps >= self.cfg.online.steps {
+            self.evaluate_now()?;
+            self.state.phase = Phase::Done;
+            self.checkpoint()?;
+        }
+        Ok(self.state.phase == Phase::Done)
+    }
+
+    /// Clears the progress bar, draws the curves, and sums the run up.
+    pub fn finish(&mut self) -> Result<TrainSummary, LearnerError> {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }
@@ -518,12 +541,24 @@ impl Trainer {
         Ok(self.summary())
     }
 
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The store id of `actor`'s episode number `episode`, once stored.
+    pub fn stored_episode(&self, actor: &str, episode: u64) -> Option<u64> {
+        self.buffer.episodes().iter().rev().find_map(|e| {
+            e.meta
+                .actor
+                .as_ref()
+                .filter(|a| a.actor == actor && a.episode == episode)
+                .map(|_| e.meta.id)
+        })
+    }
+
     fn online_loop(&mut self, actor: &mut SimActor) -> Result<(), LearnerError> {
         while self.state.phase == Phase::Online {
-            if self.state.online_steps >= self.cfg.online.steps {
-                self.evaluate_now()?;
-                self.state.phase = Phase::Done;
-                self.checkpoint()?;
+            if self.done_or_finish()? {
                 break;
             }
             actor.run_episode(self)?;

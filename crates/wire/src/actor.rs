@@ -33,11 +33,18 @@ pub enum ActorMessage {
     },
     /// Asks for a chunk for `observation`; answered by a `Chunk` with the same `id`.
     ChunkRequest { id: u64, observation: Observation },
-    /// Executed steps `first_seq .. first_seq + steps.len()` of an episode.
-    Steps {
+    /// Starts (or, after a reconnect, re-joins) the actor's episode number
+    /// `episode`; answered by `Begun` (with what is already durable), by
+    /// `EpisodeStored` when it was stored before, or by `Finished`.
+    BeginEpisode {
         episode: u64,
         /// The seed the env was reset with (stored with the episode).
         seed: u64,
+    },
+    /// Executed steps `first_seq .. first_seq + steps.len()` of an episode;
+    /// answered by `Ack`.
+    Steps {
+        episode: u64,
         first_seq: u64,
         steps: Vec<StepRecord>,
     },
@@ -48,9 +55,22 @@ pub enum ActorMessage {
         steps: u64,
         outcome: Outcome,
         final_observation: Observation,
+        stats: EpisodeStats,
     },
     /// Keepalive; answered by `Pong`.
     Ping { nonce: u64 },
+}
+
+/// How the actor acted in an episode (for the learner's metrics).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    pub decisions: u64,
+    /// Decisions whose winner was an edited chunk.
+    pub edited: u64,
+    /// Sum of the winners' values.
+    pub q_sum: f64,
+    /// Whether a human watched (and could intervene).
+    pub watched: bool,
 }
 
 /// How an episode ended, as the actor saw it.
@@ -80,6 +100,15 @@ pub enum ServerMessage {
         q: f32,
         infer_ms: f64,
     },
+    /// The episode is open; its first `durable` steps are on disk already
+    /// (resend from there). `online_steps` counts every actor's steps.
+    Begun {
+        episode: u64,
+        online_steps: u64,
+        durable: u64,
+    },
+    /// The run's online budget is spent: nothing more to do.
+    Finished,
     /// The first `durable` steps of `episode` are on disk (fsynced).
     Ack {
         episode: u64,

@@ -3,7 +3,9 @@
 //! bad input we promise to name.
 
 use expo_core::{Action, CameraSpec, Image, Observation, ObservationSpec, Source, StepRecord};
-use expo_wire::actor::{ActorMessage, ErrorCode, Outcome, ServerMessage, DEFAULT_MAX_FRAME};
+use expo_wire::actor::{
+    ActorMessage, EpisodeStats, ErrorCode, Outcome, ServerMessage, DEFAULT_MAX_FRAME,
+};
 use expo_wire::ndarray::{bin_key, NdArray};
 use expo_wire::openpi::{
     actions_from_reply, actions_reply, decode_frame, encode_value, observation_from_value,
@@ -272,9 +274,12 @@ fn actor_messages_round_trip() {
             id: 7,
             observation: observation(),
         },
-        ActorMessage::Steps {
+        ActorMessage::BeginEpisode {
             episode: 3,
             seed: 99,
+        },
+        ActorMessage::Steps {
+            episode: 3,
             first_seq: 16,
             steps: vec![step(0.5), step(-0.25)],
         },
@@ -283,6 +288,12 @@ fn actor_messages_round_trip() {
             steps: 18,
             outcome: Outcome::Truncated,
             final_observation: observation(),
+            stats: EpisodeStats {
+                decisions: 3,
+                edited: 1,
+                q_sum: 1.5,
+                watched: true,
+            },
         },
         ActorMessage::Ping { nonce: 5 },
     ];

@@ -1,0 +1,134 @@
+//! `expo-ft serve` and `expo-ft act`: the learner server and a remote actor.
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use expo_learner::actor::SimActor;
+use expo_learner::{TrainConfig, Trainer};
+use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeOptions, Server};
+use expo_sim::CubePick;
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Training config (TOML); the built-in cube-pick preset when absent.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory: replay, checkpoint, metrics, curves.
+    #[arg(long, default_value = "runs/serve")]
+    pub out: PathBuf,
+    /// Continue the run in --out (models, optimisers, every stored step).
+    #[arg(long)]
+    pub resume: bool,
+    /// Address to listen on; anything but loopback needs --api-key.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: IpAddr,
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Clients must send `Authorization: Api-Key <key>` (or set EXPO_FT_API_KEY).
+    #[arg(long, env = "EXPO_FT_API_KEY")]
+    pub api_key: Option<String>,
+    /// Seconds of silence after which a peer counts as dead.
+    #[arg(long, default_value_t = 5.0)]
+    pub dead_after: f64,
+    /// Seconds a vanished actor has to come back before its open episode
+    /// is stored as truncated.
+    #[arg(long, default_value_t = 30.0)]
+    pub actor_grace: f64,
+    /// Keep serving inference (the openpi route) after the run is done.
+    #[arg(long)]
+    pub keep_serving: bool,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn load_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
+    Ok(match path {
+        Some(p) => TrainConfig::from_file(p)?,
+        None => TrainConfig::default(),
+    })
+}
+
+fn seconds(s: f64, what: &str) -> Result<std::time::Duration> {
+    if !(s.is_finite() && s > 0.0) {
+        bail!("{what} must be a positive number of seconds, got {s}");
+    }
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
+pub fn serve(args: &ServeArgs) -> Result<()> {
+    let cfg = load_config(&args.config)?;
+    let trainer = Trainer::open(cfg, &args.out, args.resume, !args.quiet)?;
+    let mut opts = ServeOptions::loopback(args.port);
+    opts.bind = SocketAddr::new(args.host, args.port);
+    opts.api_key = args.api_key.clone();
+    opts.dead_after = seconds(args.dead_after, "--dead-after")?;
+    opts.actor_grace = seconds(args.actor_grace, "--actor-grace")?;
+    opts.exit_when_done = !args.keep_serving;
+    let server = Server::bind(trainer, opts)?;
+    let addr = server.local_addr()?;
+    eprintln!(
+        "serving on ws://{addr}: / (openpi inference), /actor (expo-ft act --server ws://{addr})"
+    );
+    server.run()?;
+    eprintln!("run finished; files in {}", args.out.display());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct ActArgs {
+    /// The server, `ws://host:port`.
+    #[arg(long, default_value = "ws://127.0.0.1:8000")]
+    pub server: String,
+    /// The task to act on (the built-in simulator).
+    #[arg(long, value_enum, default_value_t = crate::Task::CubePick)]
+    pub task: crate::Task,
+    /// The server's training config (task, chunking and the simulated
+    /// human must match); the built-in preset when absent.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// This actor's name (unique per server; a reconnect under the same
+    /// name re-joins its open episode).
+    #[arg(long, default_value = "sim-0")]
+    pub actor: String,
+    /// Seeds this actor's episodes (different actors, different episodes).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The actor's first episode number (to continue after a restart).
+    #[arg(long, default_value_t = 0)]
+    pub first_episode: u64,
+    /// Stop after this many episodes (default: until the server's run ends).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    #[arg(long, env = "EXPO_FT_API_KEY")]
+    pub api_key: Option<String>,
+}
+
+pub fn act(args: &ActArgs) -> Result<()> {
+    let cfg = load_config(&args.config)?;
+    let mut opts = ActorOptions::new(
+        &args.server,
+        &args.actor,
+        &fingerprint(&cfg),
+        cfg.agent.replan,
+    );
+    opts.api_key = args.api_key.clone();
+    let mut link = RemoteLink::connect(opts, args.first_episode)
+        .with_context(|| format!("connecting to {}", args.server))?;
+    let env = CubePick::new(cfg.task.clone())?;
+    let mut actor = SimActor::new(env, cfg.human.clone(), args.seed);
+    let mut done = 0u64;
+    while args.episodes.is_none_or(|n| done < n) {
+        match actor.run_episode(&mut link) {
+            Ok(()) => done += 1,
+            Err(_) if link.finished() => break,
+            Err(e) => return Err(e).context("acting"),
+        }
+    }
+    eprintln!(
+        "actor {}: {done} episodes, {} reconnects, {} steps the server already held after a reconnect",
+        args.actor, link.reconnects, link.already_held
+    );
+    Ok(())
+}

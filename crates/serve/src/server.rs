@@ -1,0 +1,939 @@
+//! `expo-ft serve`: the learner thread and one I/O thread per connection.
+
+use std::collections::BTreeMap;
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use expo_algos::expo_ft::Decision;
+use expo_core::{Env, Observation, ObservationSpec, StepRecord};
+use expo_learner::actor::{ActingStats, EpisodeEnd, Link};
+use expo_learner::train::Phase;
+use expo_learner::{TrainConfig, Trainer};
+use expo_wire::actor::{ActorMessage, ErrorCode, Outcome, ServerMessage, PROTOCOL_VERSION};
+use expo_wire::openpi::{self, ObservationKeys};
+use rmpv::Value;
+use tungstenite::handshake::server::{ErrorResponse, Request, Response};
+use tungstenite::http::StatusCode;
+use tungstenite::Message;
+
+use crate::conn::{ws_config, Conn, ConnError};
+use crate::ServeError;
+
+/// How the server listens and how long it waits.
+#[derive(Clone, Debug)]
+pub struct ServeOptions {
+    pub bind: SocketAddr,
+    /// Required from every client when set (`Authorization: Api-Key <key>`);
+    /// binding to anything but loopback requires one.
+    pub api_key: Option<String>,
+    pub max_frame: usize,
+    /// A peer silent this long is dropped.
+    pub dead_after: Duration,
+    pub ping_every: Duration,
+    /// A vanished actor's open episode is closed as truncated after this.
+    pub actor_grace: Duration,
+    /// Where the inference route finds cameras and state.
+    pub observation_keys: ObservationKeys,
+    /// Stop once the run is done and every actor has left (otherwise keep
+    /// serving inference with the final policy).
+    pub exit_when_done: bool,
+}
+
+impl ServeOptions {
+    pub fn loopback(port: u16) -> Self {
+        Self {
+            bind: SocketAddr::from(([127, 0, 0, 1], port)),
+            api_key: None,
+            max_frame: expo_wire::actor::DEFAULT_MAX_FRAME,
+            dead_after: Duration::from_secs(5),
+            ping_every: Duration::from_millis(500),
+            actor_grace: Duration::from_secs(30),
+            observation_keys: ObservationKeys::cube_pick(),
+            exit_when_done: true,
+        }
+    }
+}
+
+/// What actor and server must agree on: the task (cameras, image size,
+/// dynamics) and the chunking. Hex of a CRC-32 over their TOML.
+pub fn fingerprint(cfg: &TrainConfig) -> String {
+    let task = toml_of(&cfg.task);
+    let chunk = format!("horizon={} replan={}", cfg.agent.horizon, cfg.agent.replan);
+    format!(
+        "{:08x}",
+        crc32fast::hash(format!("{task}\n{chunk}").as_bytes())
+    )
+}
+
+fn toml_of<T: serde::Serialize>(v: &T) -> String {
+    toml::to_string(v).unwrap_or_default()
+}
+
+/// A request from a connection thread to the learner thread.
+enum Job {
+    Decide {
+        obs: Observation,
+        reply: Sender<Result<Decision, String>>,
+    },
+    /// An actor said hello: what is durable of its open episode.
+    Hello {
+        actor: String,
+        generation: u64,
+        reply: Sender<Vec<(u64, u64)>>,
+    },
+    Actor {
+        actor: String,
+        msg: ActorMessage,
+        reply: Sender<ServerMessage>,
+    },
+    Gone {
+        actor: String,
+        generation: u64,
+    },
+}
+
+/// Per-actor statistics, printed as actors come and go.
+#[derive(Clone, Debug, Default)]
+struct ActorStats {
+    steps: u64,
+    duplicates: u64,
+    episodes: u64,
+    successes: u64,
+    decisions: u64,
+}
+
+pub struct Server {
+    listener: TcpListener,
+    opts: ServeOptions,
+    jobs: Sender<Job>,
+    learner: JoinHandle<Result<(), ServeError>>,
+    stop: Arc<AtomicBool>,
+    spec: ObservationSpec,
+    action_dim: usize,
+    replan: usize,
+    fingerprint: String,
+    generations: Arc<std::sync::Mutex<BTreeMap<String, u64>>>,
+}
+
+/// Stops a running server from another thread.
+#[derive(Clone)]
+pub struct ServerHandle {
+    stop: Arc<AtomicBool>,
+    pub addr: SocketAddr,
+}
+
+impl ServerHandle {
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+impl Server {
+    /// Binds, prepares the learner (demos, SFT when the run is new) and
+    /// starts the learner thread. Refuses a non-loopback address without an
+    /// API key.
+    pub fn bind(mut trainer: Trainer, opts: ServeOptions) -> Result<Self, ServeError> {
+        if !opts.bind.ip().is_loopback() && opts.api_key.is_none() {
+            return Err(ServeError::Config(format!(
+                "listening on {} (not loopback) requires an API key (--api-key or \
+                 EXPO_FT_API_KEY); clients send it as `Authorization: Api-Key <key>`",
+                opts.bind
+            )));
+        }
+        let listener = TcpListener::bind(opts.bind).map_err(|e| ServeError::Io {
+            what: format!("bind {}", opts.bind),
+            source: e,
+        })?;
+        listener.set_nonblocking(true).map_err(|e| ServeError::Io {
+            what: "listener".into(),
+            source: e,
+        })?;
+        trainer.prepare()?;
+        let cfg = trainer.config().clone();
+        let env =
+            expo_sim::CubePick::new(cfg.task.clone()).map_err(expo_learner::LearnerError::from)?;
+        let spec = env.observation_spec().clone();
+        let action_dim = env.action_spec().dim();
+        opts.observation_keys.check(&spec)?;
+        let (tx, rx) = mpsc::channel();
+        let stop = Arc::new(AtomicBool::new(false));
+        let (grace, exit) = (opts.actor_grace, opts.exit_when_done);
+        let stop2 = stop.clone();
+        let learner = std::thread::Builder::new()
+            .name("learner".into())
+            .spawn(move || learner_thread(trainer, rx, grace, exit, stop2))
+            .map_err(|e| ServeError::Io {
+                what: "spawn the learner thread".into(),
+                source: e,
+            })?;
+        Ok(Self {
+            listener,
+            opts,
+            jobs: tx,
+            learner,
+            stop,
+            spec,
+            action_dim,
+            replan: cfg.agent.replan,
+            fingerprint: fingerprint(&cfg),
+            generations: Arc::default(),
+        })
+    }
+
+    pub fn local_addr(&self) -> Result<SocketAddr, ServeError> {
+        self.listener.local_addr().map_err(|e| ServeError::Io {
+            what: "local address".into(),
+            source: e,
+        })
+    }
+
+    pub fn handle(&self) -> Result<ServerHandle, ServeError> {
+        Ok(ServerHandle {
+            stop: self.stop.clone(),
+            addr: self.local_addr()?,
+        })
+    }
+
+    /// Accepts connections until the run is done (or [`ServerHandle::stop`]).
+    pub fn run(self) -> Result<(), ServeError> {
+        let ctx = Arc::new(ConnCtx {
+            opts: self.opts.clone(),
+            spec: self.spec.clone(),
+            action_dim: self.action_dim,
+            replan: self.replan,
+            fingerprint: self.fingerprint.clone(),
+            generations: self.generations.clone(),
+        });
+        while !self.stop.load(Ordering::SeqCst) && !self.learner.is_finished() {
+            match self.listener.accept() {
+                Ok((stream, peer)) => {
+                    let ctx = ctx.clone();
+                    let jobs = self.jobs.clone();
+                    let stop = self.stop.clone();
+                    let spawned = std::thread::Builder::new()
+                        .name(format!("conn-{peer}"))
+                        .spawn(move || connection(stream, peer, &ctx, jobs, &stop));
+                    if let Err(e) = spawned {
+                        eprintln!("cannot serve {peer}: {e}");
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                Err(e) => eprintln!("accept: {e}"),
+            }
+        }
+        self.stop.store(true, Ordering::SeqCst);
+        drop(self.jobs);
+        match self.learner.join() {
+            Ok(r) => r,
+            Err(_) => Err(ServeError::LearnerGone),
+        }
+    }
+}
+
+/// What every connection thread needs.
+struct ConnCtx {
+    opts: ServeOptions,
+    spec: ObservationSpec,
+    action_dim: usize,
+    replan: usize,
+    fingerprint: String,
+    generations: Arc<std::sync::Mutex<BTreeMap<String, u64>>>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Route {
+    Inference,
+    Actor,
+}
+
+fn connection(
+    stream: TcpStream,
+    peer: SocketAddr,
+    ctx: &ConnCtx,
+    jobs: Sender<Job>,
+    stop: &AtomicBool,
+) {
+    // The handshake itself must not hang on a silent peer.
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_read_timeout(Some(ctx.opts.dead_after));
+    let mut route = Route::Inference;
+    let key = ctx.opts.api_key.clone();
+    let callback = |req: &Request, resp: Response| -> Result<Response, ErrorResponse> {
+        if let Some(key) = &key {
+            let want = format!("Api-Key {key}");
+            let got = req
+                .headers()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
+            if got != Some(want.as_str()) {
+                let mut r = ErrorResponse::new(Some(
+                    "missing or wrong API key: send `Authorization: Api-Key <key>`".into(),
+                ));
+                *r.status_mut() = StatusCode::UNAUTHORIZED;
+                return Err(r);
+            }
+        }
+        route = match req.uri().path() {
+            "/" | "" => Route::Inference,
+            "/actor" => Route::Actor,
+            other => {
+                let mut r = ErrorResponse::new(Some(format!(
+                    "no route {other}: use / (openpi inference) or /actor"
+                )));
+                *r.status_mut() = StatusCode::NOT_FOUND;
+                return Err(r);
+            }
+        };
+        Ok(resp)
+    };
+    let ws = match tungstenite::accept_hdr_with_config(
+        stream,
+        callback,
+        Some(ws_config(ctx.opts.max_frame)),
+    ) {
+        Ok(ws) => ws,
+        Err(e) => {
+            eprintln!("refused {peer}: {e}");
+            return;
+        }
+    };
+    let conn = match Conn::new(ws, ctx.opts.dead_after, ctx.opts.ping_every) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{peer}: {e}");
+            return;
+        }
+    };
+    let result = match route {
+        Route::Inference => inference(conn, ctx, &jobs, stop),
+        Route::Actor => actor_route(conn, peer, ctx, &jobs, stop),
+    };
+    if let Err(e) = result {
+        eprintln!("{peer}: {e}");
+    }
+}
+
+/// Waits for a learner reply while keeping the connection alive.
+fn await_reply<T>(conn: &mut Conn, rx: &Receiver<T>, stop: &AtomicBool) -> Result<T, ConnError> {
+    loop {
+        match rx.try_recv() {
+            Ok(v) => return Ok(v),
+            Err(TryRecvError::Disconnected) => {
+                return Err(ConnError::Other("the learner stopped".into()))
+            }
+            Err(TryRecvError::Empty) => {}
+        }
+        if stop.load(Ordering::SeqCst) {
+            return Err(ConnError::Other("server stopping".into()));
+        }
+        // Frames that arrive meanwhile are protocol errors for a strictly
+        // request/reply peer; keepalives are handled inside poll.
+        if let Some(m) = conn.poll()? {
+            let _ = m;
+            return Err(ConnError::Other(
+                "a second request arrived before the reply to the first".into(),
+            ));
+        }
+    }
+}
+
+/// The openpi route: metadata on connect, then observation -> actions.
+fn inference(
+    mut conn: Conn,
+    ctx: &ConnCtx,
+    jobs: &Sender<Job>,
+    stop: &AtomicBool,
+) -> Result<(), ConnError> {
+    let keys = &ctx.opts.observation_keys;
+    let cams: Vec<Value> = ctx
+        .spec
+        .cameras
+        .iter()
+        .map(|c| {
+            Value::Map(vec![
+                (Value::from("name"), Value::from(c.name.as_str())),
+                (
+                    Value::from("key"),
+                    Value::from(keys.cameras.get(&c.name).map_or("", String::as_str)),
+                ),
+                (Value::from("height"), Value::from(c.height)),
+                (Value::from("width"), Value::from(c.width)),
+            ])
+        })
+        .collect();
+    let meta = openpi::metadata(&[
+        ("server", Value::from("expo-ft")),
+        (
+            "policy",
+            Value::from("expo-ft (OTF over base and edited chunks)"),
+        ),
+        ("action_horizon", Value::from(ctx.replan as u64)),
+        ("action_dim", Value::from(ctx.action_dim as u64)),
+        ("cameras", Value::Array(cams)),
+        ("state_key", Value::from(keys.state.as_str())),
+        ("state_dim", Value::from(ctx.spec.proprio_dim as u64)),
+    ]);
+    conn.send_binary(openpi::encode_value(&meta))?;
+    let mut prev_total: Option<f64> = None;
+    while !stop.load(Ordering::SeqCst) {
+        let Some(msg) = conn.poll()? else { continue };
+        let started = Instant::now();
+        let bytes = match msg {
+            Message::Binary(b) => b,
+            _ => {
+                conn.send(Message::text(
+                    "expected a binary msgpack observation, got a text frame",
+                ))?;
+                continue;
+            }
+        };
+        let obs = openpi::decode_frame(&bytes, ctx.opts.max_frame)
+            .and_then(|v| openpi::observation_from_value(&v, keys, &ctx.spec));
+        let obs = match obs {
+            Ok(o) => o,
+            Err(e) => {
+                conn.send(Message::text(format!("bad observation: {e}")))?;
+                continue;
+            }
+        };
+        let (tx, rx) = mpsc::channel();
+        if jobs.send(Job::Decide { obs, reply: tx }).is_err() {
+            conn.send(Message::text("the learner has stopped"))?;
+            break;
+        }
+        let infer_started = Instant::now();
+        let decision = await_reply(&mut conn, &rx, stop)?;
+        let infer_ms = infer_started.elapsed().as_secs_f64() * 1e3;
+        match decision.and_then(|d| {
+            openpi::actions_reply(&d.chunk, ctx.action_dim, infer_ms, prev_total)
+                .map_err(|e| e.to_string())
+        }) {
+            Ok(v) => conn.send_binary(openpi::encode_value(&v))?,
+            Err(e) => conn.send(Message::text(format!("inference failed: {e}")))?,
+        }
+        prev_total = Some(started.elapsed().as_secs_f64() * 1e3);
+    }
+    conn.close("server stopping");
+    Ok(())
+}
+
+fn send_msg(conn: &mut Conn, m: &ServerMessage) -> Result<(), ConnError> {
+    conn.send_binary(m.encode())
+}
+
+/// The actor route: hello first, then request/reply.
+fn actor_route(
+    mut conn: Conn,
+    peer: SocketAddr,
+    ctx: &ConnCtx,
+    jobs: &Sender<Job>,
+    stop: &AtomicBool,
+) -> Result<(), ConnError> {
+    let limit = ctx.opts.max_frame;
+    // Hello, within dead_after.
+    let hello = loop {
+        if stop.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        if let Some(m) = conn.poll()? {
+            break m;
+        }
+    };
+    let (actor, generation) = match hello {
+        Message::Binary(b) => match ActorMessage::decode(&b, limit) {
+            Ok(ActorMessage::Hello {
+                protocol,
+                fingerprint,
+                actor,
+            }) => {
+                if protocol != PROTOCOL_VERSION {
+                    let e = expo_wire::WireError::Version {
+                        got: protocol,
+                        expected: PROTOCOL_VERSION,
+                    };
+                    send_msg(
+                        &mut conn,
+                        &ServerMessage::error(ErrorCode::Version, e, true),
+                    )?;
+                    conn.close("protocol version");
+                    return Ok(());
+                }
+                if fingerprint != ctx.fingerprint {
+                    let e = format!(
+                        "config fingerprint {fingerprint} differs from the server's {}: run the \
+                         actor with the server's task config (same task, image size, H and C)",
+                        ctx.fingerprint
+                    );
+                    send_msg(
+                        &mut conn,
+                        &ServerMessage::error(ErrorCode::Fingerprint, e, true),
+                    )?;
+                    conn.close("fingerprint");
+                    return Ok(());
+                }
+                if actor.is_empty() || actor.len() > 64 {
+                    let e = "actor id must be 1 to 64 characters";
+                    send_msg(
+                        &mut conn,
+                        &ServerMessage::error(ErrorCode::Malformed, e, true),
+                    )?;
+                    conn.close("actor id");
+                    return Ok(());
+                }
+                let mut gens = ctx.generations.lock().unwrap_or_else(|e| e.into_inner());
+                let g = gens.entry(actor.clone()).or_insert(0);
+                *g += 1;
+                (actor, *g)
+            }
+            Ok(_) => {
+                let e = "the first message must be Hello";
+                send_msg(
+                    &mut conn,
+                    &ServerMessage::error(ErrorCode::Malformed, e, true),
+                )?;
+                conn.close("no hello");
+                return Ok(());
+            }
+            Err(e) => {
+                send_msg(
+                    &mut conn,
+                    &ServerMessage::error(ErrorCode::Malformed, e, true),
+                )?;
+                conn.close("malformed hello");
+                return Ok(());
+            }
+        },
+        _ => {
+            send_msg(
+                &mut conn,
+                &ServerMessage::error(ErrorCode::Malformed, "expected a binary Hello", true),
+            )?;
+            conn.close("text frame");
+            return Ok(());
+        }
+    };
+    eprintln!("actor {actor} connected from {peer}");
+    let result = serve_actor(&mut conn, &actor, generation, ctx, jobs, stop);
+    let _ = jobs.send(Job::Gone {
+        actor: actor.clone(),
+        generation,
+    });
+    match result {
+        Ok(()) | Err(ConnError::Closed) => {
+            eprintln!("actor {actor} left");
+            Ok(())
+        }
+        Err(e) => {
+            eprintln!("actor {actor} dropped: {e}");
+            Err(e)
+        }
+    }
+}
+
+fn serve_actor(
+    conn: &mut Conn,
+    actor: &str,
+    generation: u64,
+    ctx: &ConnCtx,
+    jobs: &Sender<Job>,
+    stop: &AtomicBool,
+) -> Result<(), ConnError> {
+    let limit = ctx.opts.max_frame;
+    // Welcome, with what is durable of this actor's open episode.
+    let (tx, rx) = mpsc::channel();
+    jobs.send(Job::Hello {
+        actor: actor.to_string(),
+        generation,
+        reply: tx,
+    })
+    .map_err(|_| ConnError::Other("the learner stopped".into()))?;
+    let durable = await_reply(conn, &rx, stop)?;
+    send_msg(
+        conn,
+        &ServerMessage::Welcome {
+            protocol: PROTOCOL_VERSION,
+            server: format!("expo-ft {}", env!("CARGO_PKG_VERSION")),
+            durable,
+        },
+    )?;
+    while !stop.load(Ordering::SeqCst) {
+        let Some(msg) = conn.poll()? else { continue };
+        let bytes = match msg {
+            Message::Binary(b) => b,
+            _ => {
+                let e = "expected binary msgpack, got a text frame";
+                send_msg(conn, &ServerMessage::error(ErrorCode::Malformed, e, false))?;
+                continue;
+            }
+        };
+        let msg = match ActorMessage::decode(&bytes, limit) {
+            Ok(m) => m,
+            Err(e) => {
+                let code = if e.to_string().contains("unknown variant") {
+                    ErrorCode::UnknownMessage
+                } else {
+                    ErrorCode::Malformed
+                };
+                send_msg(conn, &ServerMessage::error(code, e, false))?;
+                continue;
+            }
+        };
+        let reply = match msg {
+            ActorMessage::Ping { nonce } => ServerMessage::Pong { nonce },
+            ActorMessage::Hello { .. } => ServerMessage::error(
+                ErrorCode::Malformed,
+                "Hello was already received on this connection",
+                false,
+            ),
+            ActorMessage::ChunkRequest { id, observation } => {
+                match ctx.spec.validate(&observation) {
+                    Err(e) => ServerMessage::error(ErrorCode::BadObservation, e, false),
+                    Ok(()) => {
+                        let started = Instant::now();
+                        let (tx, rx) = mpsc::channel();
+                        if jobs
+                            .send(Job::Decide {
+                                obs: observation,
+                                reply: tx,
+                            })
+                            .is_err()
+                        {
+                            return Err(ConnError::Other("the learner stopped".into()));
+                        }
+                        match await_reply(conn, &rx, stop)? {
+                            Ok(d) => ServerMessage::Chunk {
+                                id,
+                                actions: d.chunk,
+                                action_dim: ctx.action_dim as u32,
+                                edited: d.edited,
+                                q: d.q,
+                                infer_ms: started.elapsed().as_secs_f64() * 1e3,
+                            },
+                            Err(e) => ServerMessage::error(ErrorCode::Internal, e, false),
+                        }
+                    }
+                }
+            }
+            ActorMessage::Steps {
+                episode,
+                first_seq,
+                steps,
+            } => match check_steps(&steps, &ctx.spec, ctx.action_dim) {
+                Err(e) => ServerMessage::error(ErrorCode::BadStep, e, false),
+                Ok(()) => ask(
+                    conn,
+                    jobs,
+                    actor,
+                    ActorMessage::Steps {
+                        episode,
+                        first_seq,
+                        steps,
+                    },
+                    stop,
+                )?,
+            },
+            ActorMessage::EpisodeEnd {
+                final_observation, ..
+            } if ctx.spec.validate(&final_observation).is_err() => {
+                let e = ctx.spec.validate(&final_observation).err();
+                ServerMessage::error(
+                    ErrorCode::BadObservation,
+                    format!(
+                        "final_observation: {}",
+                        e.map(|e| e.to_string()).unwrap_or_default()
+                    ),
+                    false,
+                )
+            }
+            other => ask(conn, jobs, actor, other, stop)?,
+        };
+        let fatal = matches!(reply, ServerMessage::Error { fatal: true, .. });
+        send_msg(conn, &reply)?;
+        if fatal {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn ask(
+    conn: &mut Conn,
+    jobs: &Sender<Job>,
+    actor: &str,
+    msg: ActorMessage,
+    stop: &AtomicBool,
+) -> Result<ServerMessage, ConnError> {
+    let (tx, rx) = mpsc::channel();
+    jobs.send(Job::Actor {
+        actor: actor.to_string(),
+        msg,
+        reply: tx,
+    })
+    .map_err(|_| ConnError::Other("the learner stopped".into()))?;
+    await_reply(conn, &rx, stop)
+}
+
+/// The learner thread: owns the trainer; serves jobs in arrival order.
+fn learner_thread(
+    mut trainer: Trainer,
+    jobs: Receiver<Job>,
+    grace: Duration,
+    exit_when_done: bool,
+    stop: Arc<AtomicBool>,
+) -> Result<(), ServeError> {
+    let mut stats: BTreeMap<String, ActorStats> = BTreeMap::new();
+    let mut gone: BTreeMap<String, Instant> = BTreeMap::new();
+    let mut connected: BTreeMap<String, u64> = BTreeMap::new();
+    let result = loop {
+        if stop.load(Ordering::SeqCst) {
+            break Ok(());
+        }
+        if exit_when_done && connected.is_empty() && trainer.state().phase == Phase::Done {
+            break Ok(());
+        }
+        // Actors that vanished and did not come back: close their episodes.
+        let expired: Vec<String> = gone
+            .iter()
+            .filter(|(_, t)| t.elapsed() >= grace)
+            .map(|(a, _)| a.clone())
+            .collect();
+        for a in expired {
+            gone.remove(&a);
+            match trainer.close_truncated(&a) {
+                Ok(Some(id)) => {
+                    eprintln!("actor {a} did not come back: episode {id} stored as truncated")
+                }
+                Ok(None) => {}
+                Err(e) => break_err(&e),
+            }
+        }
+        let job = match jobs.recv_timeout(Duration::from_millis(50)) {
+            Ok(j) => j,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => break Ok(()),
+        };
+        match job {
+            Job::Decide { obs, reply } => {
+                let _ = reply.send(trainer.decide(&obs).map_err(|e| e.to_string()));
+            }
+            Job::Hello {
+                actor,
+                generation,
+                reply,
+            } => {
+                gone.remove(&actor);
+                connected.insert(actor.clone(), generation);
+                let durable = trainer
+                    .open_episode(&actor)
+                    .and_then(|(ep, steps)| ep.map(|e| (e, steps)))
+                    .into_iter()
+                    .collect();
+                let _ = reply.send(durable);
+            }
+            Job::Gone { actor, generation } => {
+                if connected.get(&actor) == Some(&generation) {
+                    connected.remove(&actor);
+                    gone.insert(actor, Instant::now());
+                }
+            }
+            Job::Actor { actor, msg, reply } => {
+                let st = stats.entry(actor.clone()).or_default();
+                let out = handle(&mut trainer, &actor, msg, st);
+                match out {
+                    Ok(m) => {
+                        let _ = reply.send(m);
+                    }
+                    Err(e) => {
+                        let code = match &e {
+                            expo_learner::LearnerError::Store(_)
+                            | expo_learner::LearnerError::Buffer(_)
+                            | expo_learner::LearnerError::Io { .. } => ErrorCode::Storage,
+                            expo_learner::LearnerError::Link(_) => ErrorCode::BadStep,
+                            _ => ErrorCode::Internal,
+                        };
+                        let fatal = code == ErrorCode::Storage || code == ErrorCode::Internal;
+                        eprintln!("actor {actor}: {e}");
+                        let _ = reply.send(ServerMessage::error(code, &e, false));
+                        if fatal {
+                            // Storage failed: stop taking data rather than lose it.
+                            break Err(ServeError::Learner(e));
+                        }
+                    }
+                }
+            }
+        }
+    };
+    for (a, s) in &stats {
+        eprintln!(
+            "actor {a}: {} steps ({} duplicates dropped), {} episodes, {} successes, {} decisions",
+            s.steps, s.duplicates, s.episodes, s.successes, s.decisions
+        );
+    }
+    stop.store(true, Ordering::SeqCst);
+    trainer.finish()?;
+    result
+}
+
+fn break_err(e: &expo_learner::LearnerError) {
+    eprintln!("closing a vanished actor's episode failed: {e}");
+}
+
+fn handle(
+    trainer: &mut Trainer,
+    actor: &str,
+    msg: ActorMessage,
+    st: &mut ActorStats,
+) -> Result<ServerMessage, expo_learner::LearnerError> {
+    Ok(match msg {
+        ActorMessage::BeginEpisode { episode, seed } => {
+            if trainer.done_or_finish()? {
+                return Ok(ServerMessage::Finished);
+            }
+            match trainer.open_episode(actor) {
+                Some((Some(e), steps)) if e == episode => ServerMessage::Begun {
+                    episode,
+                    online_steps: trainer.state().online_steps,
+                    durable: steps,
+                },
+                _ => {
+                    if let Some(id) = trainer.stored_episode(actor, episode) {
+                        return Ok(ServerMessage::EpisodeStored { episode, id });
+                    }
+                    let t = trainer.begin_episode_for(actor, Some(episode), &|_| seed)?;
+                    ServerMessage::Begun {
+                        episode,
+                        online_steps: t.online_steps,
+                        durable: 0,
+                    }
+                }
+            }
+        }
+        ActorMessage::Steps {
+            episode,
+            first_seq,
+            steps,
+        } => {
+            let held = match trainer.open_episode(actor) {
+                Some((Some(e), held)) if e == episode => held,
+                _ => return Ok(ServerMessage::error(
+                    ErrorCode::OutOfOrder,
+                    format!(
+                        "steps for episode {episode}, which is not open: send BeginEpisode first"
+                    ),
+                    false,
+                )),
+            };
+            if first_seq > held {
+                return Ok(ServerMessage::error(
+                    ErrorCode::OutOfOrder,
+                    format!(
+                        "steps from {first_seq} leave a gap: {held} are held; resend from {held}"
+                    ),
+                    false,
+                ));
+            }
+            let skip = (held - first_seq) as usize;
+            st.duplicates += skip.min(steps.len()) as u64;
+            for step in steps.into_iter().skip(skip) {
+                trainer.record_for(actor, step)?;
+                st.steps += 1;
+            }
+            let durable = trainer.sync_for(actor)?;
+            ServerMessage::Ack { episode, durable }
+        }
+        ActorMessage::EpisodeEnd {
+            episode,
+            steps,
+            outcome,
+            final_observation,
+            stats,
+        } => {
+            if let Some(id) = trainer.stored_episode(actor, episode) {
+                return Ok(ServerMessage::EpisodeStored { episode, id });
+            }
+            match trainer.open_episode(actor) {
+                Some((Some(e), held)) if e == episode && held == steps => {}
+                Some((Some(e), held)) if e == episode => {
+                    return Ok(ServerMessage::error(
+                        ErrorCode::OutOfOrder,
+                        format!("episode {episode} ends after {steps} steps but {held} are held; resend from {held}"),
+                        false,
+                    ))
+                }
+                _ => {
+                    return Ok(ServerMessage::error(
+                        ErrorCode::OutOfOrder,
+                        format!("episode {episode} is not open"),
+                        false,
+                    ))
+                }
+            }
+            let id = trainer.end_episode_for(
+                actor,
+                EpisodeEnd {
+                    final_observation,
+                    stats: ActingStats {
+                        decisions: stats.decisions as usize,
+                        edited: stats.edited as usize,
+                        q_sum: stats.q_sum,
+                        watched: stats.watched,
+                    },
+                },
+            )?;
+            st.episodes += 1;
+            st.successes += u64::from(outcome == Outcome::Success);
+            st.decisions += stats.decisions;
+            ServerMessage::EpisodeStored { episode, id }
+        }
+        ActorMessage::Hello { .. }
+        | ActorMessage::ChunkRequest { .. }
+        | ActorMessage::Ping { .. } => ServerMessage::error(
+            ErrorCode::Internal,
+            "routed to the learner by mistake",
+            false,
+        ),
+    })
+}
+
+/// Executed steps must match the task and be finite: nothing else reaches
+/// the replay (or its files).
+fn check_steps(
+    steps: &[StepRecord],
+    spec: &ObservationSpec,
+    action_dim: usize,
+) -> Result<(), String> {
+    for (k, step) in steps.iter().enumerate() {
+        spec.validate(&step.observation)
+            .map_err(|e| format!("step {k}: observation: {e}"))?;
+        if step.action.len() != action_dim {
+            return Err(format!(
+                "step {k}: action has {} values, expected {action_dim}",
+                step.action.len()
+            ));
+        }
+        if let Some((i, v)) = step
+            .action
+            .as_slice()
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !v.is_finite())
+        {
+            return Err(format!(
+                "step {k}: action[{i}] is {v}, expected a finite number"
+            ));
+        }
+        if !step.reward.is_finite() {
+            return Err(format!(
+                "step {k}: reward is {}, expected a finite number",
+                step.reward
+            ));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,581 @@
+//! One server on loopback with real sockets: actors training together,
+//! resends, bad input, the openpi route, API keys and dead peers.
+
+use std::net::{SocketAddr, TcpStream};
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use expo_core::{Action, Env, Observation, Source, StepRecord};
+use expo_learner::actor::SimActor;
+use expo_learner::{Schedule, TrainConfig, Trainer};
+use expo_replay::{EpisodeFile, EpisodeStore};
+use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeError, ServeOptions, Server};
+use expo_sim::CubePick;
+use expo_wire::actor::{
+    ActorMessage, EpisodeStats, ErrorCode, Outcome, ServerMessage, PROTOCOL_VERSION,
+};
+use expo_wire::openpi::{self, ObservationKeys};
+use rmpv::Value;
+use tungstenite::client::IntoClientRequest;
+use tungstenite::{Message, WebSocket};
+
+/// libtorch's generator is process-global: servers of different tests
+/// take turns.
+static TORCH: Mutex<()> = Mutex::new(());
+
+fn torch_lock() -> MutexGuard<'static, ()> {
+    TORCH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn tiny(online_steps: u64) -> TrainConfig {
+    let mut cfg = TrainConfig::default();
+    cfg.task.image_size = 16;
+    cfg.task.time_limit = 24;
+    cfg.demos.episodes = 2;
+    cfg.sft.steps = 2;
+    cfg.online.steps = online_steps;
+    cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
+    cfg.eval.trials = 1;
+    cfg.eval.every = 1000;
+    let a = &mut cfg.agent;
+    a.horizon = 4;
+    a.replan = 4;
+    a.num_samples = 2;
+    a.utd = 1;
+    a.batch_size = 4;
+    a.base_steps = 1;
+    a.flow_steps = 2;
+    a.critic.members = 2;
+    a.critic.hidden = vec![16];
+    a.edit.hidden = vec![16];
+    a.critic_encoder.image.filters = 4;
+    a.critic_encoder.image.out_dim = 8;
+    a.critic_encoder.proprio_dim_out = 8;
+    a.base.horizon = 4;
+    a.base.hidden = vec![16];
+    a.base.encoder = a.critic_encoder.clone();
+    cfg
+}
+
+struct Running {
+    addr: SocketAddr,
+    handle: expo_serve::ServerHandle,
+    thread: JoinHandle<Result<(), ServeError>>,
+}
+
+fn start(cfg: &TrainConfig, dir: &Path, tweak: impl FnOnce(&mut ServeOptions)) -> Running {
+    let trainer = Trainer::open(cfg.clone(), dir, true, false).unwrap();
+    let mut opts = ServeOptions::loopback(0);
+    opts.dead_after = Duration::from_secs(2);
+    opts.ping_every = Duration::from_millis(200);
+    tweak(&mut opts);
+    let server = Server::bind(trainer, opts).unwrap();
+    let handle = server.handle().unwrap();
+    let addr = handle.addr;
+    let thread = std::thread::spawn(move || server.run());
+    Running {
+        addr,
+        handle,
+        thread,
+    }
+}
+
+impl Running {
+    fn stop(self) {
+        self.handle.stop();
+        self.thread.join().unwrap().unwrap();
+    }
+}
+
+type Ws = WebSocket<TcpStream>;
+
+fn raw(addr: SocketAddr, path: &str, key: Option<&str>) -> Result<Ws, tungstenite::Error> {
+    let stream = TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    let mut req = format!("ws://{addr}{path}").into_client_request().unwrap();
+    if let Some(k) = key {
+        req.headers_mut()
+            .insert("Authorization", format!("Api-Key {k}").parse().unwrap());
+    }
+    tungstenite::client::client(req, stream)
+        .map(|(ws, _)| ws)
+        .map_err(|e| match e {
+            tungstenite::HandshakeError::Failure(e) => e,
+            other => panic!("handshake: {other}"),
+        })
+}
+
+fn recv(ws: &mut Ws) -> Message {
+    loop {
+        match ws.read().unwrap() {
+            Message::Ping(_) | Message::Pong(_) => continue,
+            m => return m,
+        }
+    }
+}
+
+fn ask(ws: &mut Ws, m: &ActorMessage) -> ServerMessage {
+    ws.send(Message::binary(m.encode())).unwrap();
+    reply(ws)
+}
+
+fn reply(ws: &mut Ws) -> ServerMessage {
+    match recv(ws) {
+        Message::Binary(b) => ServerMessage::decode(&b, 1 << 30).unwrap(),
+        other => panic!("expected a binary reply, got {other:?}"),
+    }
+}
+
+fn hello(ws: &mut Ws, cfg: &TrainConfig, actor: &str) -> ServerMessage {
+    ask(
+        ws,
+        &ActorMessage::Hello {
+            protocol: PROTOCOL_VERSION,
+            fingerprint: fingerprint(cfg),
+            actor: actor.into(),
+        },
+    )
+}
+
+/// `n` executed steps from the sim (zero actions), valid for the task.
+fn sim_steps(cfg: &TrainConfig, n: usize) -> (Vec<StepRecord>, Observation) {
+    let mut env = CubePick::new(cfg.task.clone()).unwrap();
+    let mut obs = env.reset(5).unwrap();
+    let mut steps = Vec::new();
+    for _ in 0..n {
+        let t = env.step(&Action::zeros(5)).unwrap();
+        steps.push(StepRecord {
+            observation: std::mem::replace(&mut obs, t.observation),
+            action: Action::zeros(5),
+            source: Source::Policy,
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+            success: false,
+        });
+    }
+    (steps, obs)
+}
+
+fn error_code(m: &ServerMessage) -> Option<(ErrorCode, String, bool)> {
+    match m {
+        ServerMessage::Error {
+            code,
+            message,
+            fatal,
+        } => Some((*code, message.clone(), *fatal)),
+        _ => None,
+    }
+}
+
+fn run_actor(addr: SocketAddr, cfg: &TrainConfig, name: &str, seed: u64) -> (u64, RemoteLink) {
+    let opts = ActorOptions::new(
+        &format!("ws://{addr}"),
+        name,
+        &fingerprint(cfg),
+        cfg.agent.replan,
+    );
+    let mut link = RemoteLink::connect(opts, 0).unwrap();
+    let mut actor = SimActor::new(
+        CubePick::new(cfg.task.clone()).unwrap(),
+        cfg.human.clone(),
+        seed,
+    );
+    let mut episodes = 0;
+    loop {
+        match actor.run_episode(&mut link) {
+            Ok(()) => episodes += 1,
+            Err(_) if link.finished() => return (episodes, link),
+            Err(e) => panic!("actor {name}: {e}"),
+        }
+    }
+}
+
+#[test]
+fn two_actors_train_together_into_one_replay() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(150);
+    let s = start(&cfg, dir.path(), |_| {});
+    let addr = s.addr;
+    let (c1, c2) = (cfg.clone(), cfg.clone());
+    let a = std::thread::spawn(move || run_actor(addr, &c1, "left", 1));
+    let b = std::thread::spawn(move || run_actor(addr, &c2, "right", 2));
+    let (na, _) = a.join().unwrap();
+    let (nb, _) = b.join().unwrap();
+    // The run is done and both actors left: the server stops by itself.
+    s.thread.join().unwrap().unwrap();
+    assert!(
+        na >= 1 && nb >= 1,
+        "both actors stored episodes: {na}, {nb}"
+    );
+    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let (episodes, incomplete) = store.load_complete().unwrap();
+    assert!(incomplete.is_empty());
+    let online: Vec<_> = episodes.iter().filter(|e| e.meta.actor.is_some()).collect();
+    let by = |name: &str| {
+        online
+            .iter()
+            .filter(|e| e.meta.actor.as_ref().unwrap().actor == name)
+            .count() as u64
+    };
+    assert_eq!((by("left"), by("right")), (na, nb));
+    // Every step the server counted is in exactly one stored episode.
+    let stored: usize = online.iter().map(|e| e.len()).sum();
+    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
+    assert_eq!(
+        state["trainer"]["online_steps"].as_u64().unwrap(),
+        stored as u64
+    );
+    assert!(stored as u64 >= 150);
+    let metrics = expo_learner::metrics::read_lines(&dir.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.len() as u64, na + nb);
+    assert!(metrics.iter().any(|m| m["actor"] == "left"));
+    assert!(metrics.iter().any(|m| m["actor"] == "right"));
+}
+
+#[test]
+fn resent_steps_are_deduplicated_and_a_reconnect_rejoins_the_episode() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let (steps, last_obs) = sim_steps(&cfg, 8);
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    assert!(
+        matches!(hello(&mut ws, &cfg, "r1"), ServerMessage::Welcome { ref durable, .. } if durable.is_empty())
+    );
+    let begun = ask(
+        &mut ws,
+        &ActorMessage::BeginEpisode {
+            episode: 0,
+            seed: 9,
+        },
+    );
+    assert!(
+        matches!(begun, ServerMessage::Begun { durable: 0, .. }),
+        "{begun:?}"
+    );
+    let send = |ws: &mut Ws, from: usize, to: usize| {
+        ask(
+            ws,
+            &ActorMessage::Steps {
+                episode: 0,
+                first_seq: from as u64,
+                steps: steps[from..to].to_vec(),
+            },
+        )
+    };
+    assert_eq!(
+        send(&mut ws, 0, 5),
+        ServerMessage::Ack {
+            episode: 0,
+            durable: 5
+        }
+    );
+    // Steps 3 and 4 again (as after a lost ack), then 5..8: only 5..8 are new.
+    assert_eq!(
+        send(&mut ws, 3, 8),
+        ServerMessage::Ack {
+            episode: 0,
+            durable: 8
+        }
+    );
+    // A pure duplicate is acknowledged without storing anything.
+    assert_eq!(
+        send(&mut ws, 7, 8),
+        ServerMessage::Ack {
+            episode: 0,
+            durable: 8
+        }
+    );
+    // A gap is refused and names where to resume.
+    let gap = ask(
+        &mut ws,
+        &ActorMessage::Steps {
+            episode: 0,
+            first_seq: 10,
+            steps: steps[0..1].to_vec(),
+        },
+    );
+    let (code, msg, fatal) = error_code(&gap).unwrap();
+    assert_eq!(code, ErrorCode::OutOfOrder);
+    assert!(msg.contains("resend from 8") && !fatal, "{msg}");
+    // The connection drops mid-episode; the actor comes back.
+    drop(ws);
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    match hello(&mut ws, &cfg, "r1") {
+        ServerMessage::Welcome { durable, .. } => assert_eq!(durable, vec![(0, 8)]),
+        other => panic!("{other:?}"),
+    }
+    let again = ask(
+        &mut ws,
+        &ActorMessage::BeginEpisode {
+            episode: 0,
+            seed: 9,
+        },
+    );
+    assert!(
+        matches!(again, ServerMessage::Begun { durable: 8, .. }),
+        "{again:?}"
+    );
+    let end = ask(
+        &mut ws,
+        &ActorMessage::EpisodeEnd {
+            episode: 0,
+            steps: 8,
+            outcome: Outcome::Failure,
+            final_observation: last_obs.clone(),
+            stats: EpisodeStats::default(),
+        },
+    );
+    let ServerMessage::EpisodeStored { id, .. } = end else {
+        panic!("{end:?}")
+    };
+    // Ending it twice (a lost EpisodeStored) is answered, not stored twice.
+    let twice = ask(
+        &mut ws,
+        &ActorMessage::EpisodeEnd {
+            episode: 0,
+            steps: 8,
+            outcome: Outcome::Failure,
+            final_observation: last_obs,
+            stats: EpisodeStats::default(),
+        },
+    );
+    assert_eq!(twice, ServerMessage::EpisodeStored { episode: 0, id });
+    drop(ws);
+    s.stop();
+    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    match store.read(id).unwrap() {
+        EpisodeFile::Complete(e) => {
+            assert_eq!(e.steps, steps);
+            assert_eq!(e.meta.seed, 9);
+        }
+        EpisodeFile::Incomplete { .. } => panic!("episode {id} not closed"),
+    }
+}
+
+#[test]
+fn bad_input_is_named_and_other_clients_keep_being_served() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |o| o.max_frame = 64 << 10);
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    assert!(matches!(
+        hello(&mut ws, &cfg, "bad"),
+        ServerMessage::Welcome { .. }
+    ));
+    // Malformed msgpack: named, connection kept.
+    ws.send(Message::binary(vec![0xc1, 0x00, 0xff])).unwrap();
+    let (code, _, fatal) = error_code(&reply(&mut ws)).unwrap();
+    assert_eq!((code, fatal), (ErrorCode::Malformed, false));
+    // An unknown message type.
+    let unknown = openpi::encode_value(&Value::Map(vec![(
+        Value::from("Teleport"),
+        Value::Map(vec![]),
+    )]));
+    ws.send(Message::binary(unknown)).unwrap();
+    let (code, msg, _) = error_code(&reply(&mut ws)).unwrap();
+    assert_eq!(code, ErrorCode::UnknownMessage, "{msg}");
+    assert!(msg.contains("Teleport"), "{msg}");
+    // A wrong image shape.
+    let (steps, _) = sim_steps(&cfg, 2);
+    let mut obs = steps[0].observation.clone();
+    obs.cameras
+        .insert("side".into(), expo_core::Image::black(20, 16));
+    let r = ask(
+        &mut ws,
+        &ActorMessage::ChunkRequest {
+            id: 1,
+            observation: obs,
+        },
+    );
+    let (code, msg, _) = error_code(&r).unwrap();
+    assert_eq!(code, ErrorCode::BadObservation);
+    assert!(msg.contains("20x16") && msg.contains("16x16"), "{msg}");
+    // A NaN action in an executed step never reaches the replay.
+    assert!(matches!(
+        ask(
+            &mut ws,
+            &ActorMessage::BeginEpisode {
+                episode: 0,
+                seed: 1
+            }
+        ),
+        ServerMessage::Begun { .. }
+    ));
+    let mut nan = steps.clone();
+    nan[1].action = Action::new(vec![0.0, f32::NAN, 0.0, 0.0, 0.0]);
+    let r = ask(
+        &mut ws,
+        &ActorMessage::Steps {
+            episode: 0,
+            first_seq: 0,
+            steps: nan,
+        },
+    );
+    let (code, msg, _) = error_code(&r).unwrap();
+    assert_eq!(code, ErrorCode::BadStep);
+    assert!(
+        msg.contains("step 1") && msg.contains("action[1]") && msg.contains("NaN"),
+        "{msg}"
+    );
+    // Still served: a valid chunk request works on the same connection.
+    let r = ask(
+        &mut ws,
+        &ActorMessage::ChunkRequest {
+            id: 2,
+            observation: steps[0].observation.clone(),
+        },
+    );
+    assert!(
+        matches!(r, ServerMessage::Chunk { id: 2, ref actions, .. } if actions.len() == 4 * 5),
+        "{r:?}"
+    );
+    // An oversized frame closes that connection only.
+    let mut other = raw(s.addr, "/actor", None).unwrap();
+    assert!(matches!(
+        hello(&mut other, &cfg, "other"),
+        ServerMessage::Welcome { .. }
+    ));
+    let _ = ws.send(Message::binary(vec![0u8; 100 << 10]));
+    let closed = (0..50).any(|_| match ws.read() {
+        Err(_) | Ok(Message::Close(_)) => true,
+        Ok(_) => false,
+    });
+    assert!(closed, "the oversized sender is disconnected");
+    let r = ask(&mut other, &ActorMessage::Ping { nonce: 7 });
+    assert_eq!(r, ServerMessage::Pong { nonce: 7 });
+    // Version and fingerprint mismatches are fatal, with the reason.
+    let mut v = raw(s.addr, "/actor", None).unwrap();
+    let r = ask(
+        &mut v,
+        &ActorMessage::Hello {
+            protocol: 99,
+            fingerprint: fingerprint(&cfg),
+            actor: "v".into(),
+        },
+    );
+    let (code, msg, fatal) = error_code(&r).unwrap();
+    assert_eq!((code, fatal), (ErrorCode::Version, true));
+    assert!(
+        msg.contains("99") && msg.contains(&PROTOCOL_VERSION.to_string()),
+        "{msg}"
+    );
+    let mut f = raw(s.addr, "/actor", None).unwrap();
+    let r = ask(
+        &mut f,
+        &ActorMessage::Hello {
+            protocol: PROTOCOL_VERSION,
+            fingerprint: "deadbeef".into(),
+            actor: "f".into(),
+        },
+    );
+    let (code, msg, _) = error_code(&r).unwrap();
+    assert_eq!(code, ErrorCode::Fingerprint);
+    assert!(msg.contains("deadbeef"), "{msg}");
+    drop((other, v, f));
+    s.stop();
+}
+
+#[test]
+fn openpi_route_sends_metadata_then_actions_and_names_bad_observations() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let mut ws = raw(s.addr, "/", None).unwrap();
+    let Message::Binary(meta) = recv(&mut ws) else {
+        panic!("metadata first")
+    };
+    let meta = openpi::decode_frame(&meta, 1 << 20).unwrap();
+    let get = |k: &str| expo_wire::ndarray::lookup(meta.as_map().unwrap(), k).cloned();
+    assert_eq!(get("action_dim").and_then(|v| v.as_u64()), Some(5));
+    assert_eq!(get("action_horizon").and_then(|v| v.as_u64()), Some(4));
+    let (steps, _) = sim_steps(&cfg, 1);
+    let keys = ObservationKeys::cube_pick();
+    let obs = openpi::observation_to_value(&steps[0].observation, &keys, Some("pick")).unwrap();
+    ws.send(Message::binary(openpi::encode_value(&obs)))
+        .unwrap();
+    let Message::Binary(b) = recv(&mut ws) else {
+        panic!("actions")
+    };
+    let (actions, rows, dim) =
+        openpi::actions_from_reply(&openpi::decode_frame(&b, 1 << 20).unwrap()).unwrap();
+    assert_eq!((rows, dim), (4, 5));
+    assert!(actions.iter().all(|a| a.is_finite() && a.abs() <= 1.0));
+    // A CHW image is named in a text frame (openpi-client raises it).
+    let mut bad = steps[0].observation.clone();
+    bad.cameras.remove("wrist");
+    let v = openpi::observation_to_value(&bad, &keys, None).unwrap();
+    ws.send(Message::binary(openpi::encode_value(&v))).unwrap();
+    match recv(&mut ws) {
+        Message::Text(t) => assert!(t.contains("observation/wrist_image"), "{t}"),
+        other => panic!("expected a text error, got {other:?}"),
+    }
+    // ... and the connection goes on serving.
+    ws.send(Message::binary(openpi::encode_value(&obs)))
+        .unwrap();
+    assert!(matches!(recv(&mut ws), Message::Binary(_)));
+    drop(ws);
+    s.stop();
+}
+
+#[test]
+fn api_keys_are_required_off_loopback_and_checked_when_set() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let trainer = Trainer::open(cfg.clone(), dir.path(), true, false).unwrap();
+    let mut opts = ServeOptions::loopback(0);
+    opts.bind = "0.0.0.0:0".parse().unwrap();
+    let err = Server::bind(trainer, opts).err().unwrap();
+    assert!(err.to_string().contains("requires an API key"), "{err}");
+    let s = start(&cfg, dir.path(), |o| o.api_key = Some("s3cret".into()));
+    let refused = raw(s.addr, "/", None).err().unwrap();
+    assert!(refused.to_string().contains("401"), "{refused}");
+    let wrong = raw(s.addr, "/actor", Some("guess")).err().unwrap();
+    assert!(wrong.to_string().contains("401"), "{wrong}");
+    let mut ok = raw(s.addr, "/actor", Some("s3cret")).unwrap();
+    assert!(matches!(
+        hello(&mut ok, &cfg, "k"),
+        ServerMessage::Welcome { .. }
+    ));
+    drop(ok);
+    s.stop();
+}
+
+#[test]
+fn a_silent_peer_is_dropped_within_the_deadline() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |o| {
+        o.dead_after = Duration::from_millis(800)
+    });
+    // A peer that completes the handshake, then never reads or answers pings.
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    assert!(matches!(
+        hello(&mut ws, &cfg, "mute"),
+        ServerMessage::Welcome { .. }
+    ));
+    std::thread::sleep(Duration::from_millis(1500));
+    let started = Instant::now();
+    let closed = loop {
+        match ws.read() {
+            Ok(Message::Close(_)) | Err(_) => break true,
+            Ok(_) if started.elapsed() > Duration::from_secs(5) => break false,
+            Ok(_) => continue,
+        }
+    };
+    assert!(closed, "the server hung up on the silent peer");
+    s.stop();
+}

@@ -71,6 +71,10 @@ pub struct TrainerState {
     pub wall_s: f64,
     /// Episodes in the replay buffer when the checkpoint was written.
     pub buffer_episodes: usize,
+    /// Steps of each remote actor's open episode, already counted in
+    /// `online_steps` when the checkpoint was written.
+    #[serde(default)]
+    pub open_steps: BTreeMap<String, u64>,
 }
 
 /// What `train` reports at the end.
@@ -282,8 +286,14 @@ impl Trainer {
                 evals: Vec::new(),
                 wall_s: 0.0,
                 buffer_episodes: 0,
+                open_steps: BTreeMap::new(),
             },
         };
+        let mut state = state;
+        let open = reopen_remote_episodes(&buffer)?;
+        if resume {
+            count_remote_steps_since(&mut state, &buffer, &open);
+        }
         if resume && buffer.episodes().len() > state.buffer_episodes && state.phase != Phase::Sft {
             eprintln!(
                 "note: the replay holds {} episodes newer than the checkpoint; they are kept \
@@ -291,7 +301,6 @@ impl Trainer {
                 buffer.episodes().len() - state.buffer_episodes
             );
         }
-        let open = reopen_remote_episodes(&buffer)?;
         let metrics =
             MetricsLog::append(&out.join("metrics.jsonl")).map_err(|e| LearnerError::Io {
                 what: "open metrics.jsonl".into(),
@@ -464,6 +473,12 @@ impl Trainer {
 
     fn checkpoint(&mut self) -> Result<(), LearnerError> {
         self.state.buffer_episodes = self.buffer.episodes().len();
+        self.state.open_steps = self
+            .open
+            .iter()
+            .filter(|(a, _)| a.as_str() != LOCAL_ACTOR)
+            .map(|(a, e)| (a.clone(), e.steps.len() as u64))
+            .collect();
         let mut state = self.state.clone();
         state.wall_s = self.wall();
         checkpoint::save(&self.out.join("checkpoint"), &self.agent, &state, &self.cfg)
@@ -703,6 +718,29 @@ fn reopen_remote_episodes(
         );
     }
     Ok(open)
+}
+
+/// After a crash: remote actors' steps acknowledged since the checkpoint
+/// (in episodes stored after it, and in episodes still open) are training
+/// data the checkpoint's counters have not seen; count them. (An
+/// in-process episode after the checkpoint is redone instead.)
+fn count_remote_steps_since(
+    state: &mut TrainerState,
+    buffer: &ReplayBuffer,
+    open: &BTreeMap<String, OpenEpisode>,
+) {
+    let mut counted = std::mem::take(&mut state.open_steps);
+    for e in buffer.episodes().iter().skip(state.buffer_episodes) {
+        let Some(a) = &e.meta.actor else { continue };
+        let k = counted.remove(&a.actor).unwrap_or(0);
+        state.online_steps += (e.len() as u64).saturating_sub(k);
+        state.online_episodes += 1;
+    }
+    for (actor, ep) in open {
+        let k = counted.remove(actor).unwrap_or(0);
+        state.online_steps += (ep.steps.len() as u64).saturating_sub(k);
+    }
+    state.buffer_episodes = buffer.episodes().len();
 }
 
 /// The learner's side of the actor route, by actor name: what the server

@@ -210,6 +210,9 @@ impl RemoteLink {
                     let n = self.acknowledge(durable);
                     self.already_held += n;
                 }
+                // Stored before the connection dropped: the retried end is
+                // answered the same way.
+                Ok(ServerMessage::EpisodeStored { .. }) => {}
                 Ok(other) => return Err(ServeError::Refused(describe(&other))),
                 Err(Failure::Refused(m)) => return Err(ServeError::Refused(m)),
                 Err(Failure::Conn(m)) => return Err(ServeError::WebSocket(m)),

@@ -792,7 +792,11 @@ fn handle(
 ) -> Result<ServerMessage, expo_learner::LearnerError> {
     Ok(match msg {
         ActorMessage::BeginEpisode { episode, seed } => {
-            if trainer.done_or_finish()? {
+            let rejoin = matches!(trainer.open_episode(actor), Some((Some(e), _)) if e == episode);
+            if !rejoin
+                && trainer.stored_episode(actor, episode).is_none()
+                && trainer.done_or_finish()?
+            {
                 return Ok(ServerMessage::Finished);
             }
             match trainer.open_episode(actor) {
@@ -821,13 +825,15 @@ fn handle(
         } => {
             let held = match trainer.open_episode(actor) {
                 Some((Some(e), held)) if e == episode => held,
-                _ => return Ok(ServerMessage::error(
-                    ErrorCode::OutOfOrder,
-                    format!(
+                _ => {
+                    return Ok(ServerMessage::error(
+                        ErrorCode::OutOfOrder,
+                        format!(
                         "steps for episode {episode}, which is not open: send BeginEpisode first"
                     ),
-                    false,
-                )),
+                        false,
+                    ))
+                }
             };
             if first_seq > held {
                 return Ok(ServerMessage::error(

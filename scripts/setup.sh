@@ -19,14 +19,27 @@ route=lean
 [ "${EXPO_FT_CUDA:-0}" = "1" ] && route=full
 stamp="$deps/setup-$route-torch-$torch_version.ok"
 
+python=${PYTHON:-python3}
+command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to fetch the PyTorch wheel from PyPI" >&2; exit 1; }
+
+# openpi-client (PyPI), for the test that drives `expo-ft serve` the way an
+# openpi robot client does: PYTHONPATH=.deps/openpi-client.
+openpi_version=0.1.2
+openpi="$deps/openpi-client"
+openpi_stamp="$deps/setup-openpi-client-$openpi_version.ok"
+if [ ! -f "$openpi_stamp" ]; then
+  echo "setup: installing openpi-client $openpi_version into $openpi" >&2
+  rm -rf "$openpi"
+  "$python" -m pip install --root-user-action=ignore --disable-pip-version-check --no-warn-script-location \
+    --quiet --target "$openpi" "openpi-client==$openpi_version"
+  touch "$openpi_stamp"
+fi
+
 if [ -f "$stamp" ] && [ -f "$target/torch/lib/libtorch.so" ]; then
   exit 0
 fi
-
-python=${PYTHON:-python3}
-command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to fetch the PyTorch wheel from PyPI" >&2; exit 1; }
 echo "setup: installing libtorch $torch_version ($route route) into $target" >&2
-rm -rf "$target" "$deps"/setup-*.ok
+rm -rf "$target" "$deps"/setup-lean-*.ok "$deps"/setup-full-*.ok
 mkdir -p "$target"
 pip_install() { "$python" -m pip install --root-user-action=ignore --disable-pip-version-check --no-warn-script-location --quiet --target "$target" "$@"; }
 

@@ -14,6 +14,9 @@ pub enum Target {
     /// The learner: one update round (UTD 20, batch 64, two 64x64 cameras,
     /// default nets), its parts, an SFT step, and OTF decision latency (8+8).
     Learner,
+    /// The network path on loopback: decision latency over both routes,
+    /// step ingestion, dead-peer detection, resume time.
+    Serve,
 }
 
 #[derive(Args)]
@@ -32,6 +35,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     match args.target {
         Target::Sim => bench_sim(args),
         Target::Learner => bench_learner(args),
+        Target::Serve => crate::bench_serve::bench_serve(),
     }
 }
 

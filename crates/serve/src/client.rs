@@ -62,6 +62,10 @@ impl ActorOptions {
     }
 }
 
+/// Steps per message at most (64 two-camera 224x224 steps are ~19 MB,
+/// below the default frame limit).
+pub const MAX_BATCH: usize = 64;
+
 /// The episode in progress, as the actor holds it.
 struct Current {
     number: u64,
@@ -276,8 +280,9 @@ impl RemoteLink {
         }
     }
 
-    /// Sends every unacknowledged step; returns when the server holds them.
-    fn flush_steps(&mut self) -> Result<(), ServeError> {
+    /// Sends every unacknowledged step (in batches of at most
+    /// [`MAX_BATCH`]); returns when the server holds them durably.
+    pub fn flush_steps(&mut self) -> Result<(), ServeError> {
         loop {
             let Some(cur) = &self.current else {
                 return Ok(());
@@ -290,7 +295,9 @@ impl RemoteLink {
                 ActorMessage::Steps {
                     episode: cur.map_or(0, |c| c.number),
                     first_seq: cur.map_or(0, |c| c.durable),
-                    steps: cur.map_or_else(Vec::new, |c| c.unacked.iter().cloned().collect()),
+                    steps: cur.map_or_else(Vec::new, |c| {
+                        c.unacked.iter().take(MAX_BATCH).cloned().collect()
+                    }),
                 }
             })?;
             match reply {
@@ -468,5 +475,97 @@ impl Drop for RemoteLink {
         if let Some(c) = self.conn.take() {
             c.close("actor done");
         }
+    }
+}
+
+/// A client of the openpi inference route, for Rust programs and
+/// benchmarks: the same frames `openpi-client` sends.
+pub struct OpenpiClient {
+    conn: Conn,
+    metadata: rmpv::Value,
+    max_frame: usize,
+    reply_timeout: Duration,
+}
+
+impl OpenpiClient {
+    pub fn connect(url: &str, api_key: Option<&str>) -> Result<Self, ServeError> {
+        let hostport = url
+            .trim_end_matches('/')
+            .strip_prefix("ws://")
+            .ok_or_else(|| ServeError::Config(format!("server URL {url} must start with ws://")))?;
+        let addr = hostport
+            .to_socket_addrs()
+            .map_err(|e| ServeError::Io {
+                what: format!("resolve {hostport}"),
+                source: e,
+            })?
+            .next()
+            .ok_or_else(|| ServeError::Config(format!("{hostport} resolves to nothing")))?;
+        let dead_after = Duration::from_secs(5);
+        let stream = TcpStream::connect_timeout(&addr, dead_after).map_err(|e| ServeError::Io {
+            what: format!("connect {addr}"),
+            source: e,
+        })?;
+        let mut req = format!("ws://{hostport}/")
+            .into_client_request()
+            .map_err(|e| ServeError::Config(e.to_string()))?;
+        if let Some(key) = api_key {
+            let v = HeaderValue::from_str(&format!("Api-Key {key}"))
+                .map_err(|e| ServeError::Config(e.to_string()))?;
+            req.headers_mut().insert("Authorization", v);
+        }
+        let max_frame = expo_wire::actor::DEFAULT_MAX_FRAME;
+        let (ws, _) =
+            tungstenite::client::client_with_config(req, stream, Some(ws_config(max_frame)))
+                .map_err(|e| ServeError::WebSocket(e.to_string()))?;
+        let mut conn = Conn::new(ws, dead_after, Duration::from_millis(500))
+            .map_err(|e| ServeError::WebSocket(e.to_string()))?;
+        let reply_timeout = Duration::from_secs(60);
+        let metadata = Self::read_value(&mut conn, max_frame, reply_timeout)?;
+        Ok(Self {
+            conn,
+            metadata,
+            max_frame,
+            reply_timeout,
+        })
+    }
+
+    pub fn metadata(&self) -> &rmpv::Value {
+        &self.metadata
+    }
+
+    fn read_value(
+        conn: &mut Conn,
+        max_frame: usize,
+        timeout: Duration,
+    ) -> Result<rmpv::Value, ServeError> {
+        let started = Instant::now();
+        loop {
+            match conn
+                .poll()
+                .map_err(|e| ServeError::WebSocket(e.to_string()))?
+            {
+                Some(Message::Binary(b)) => {
+                    return Ok(expo_wire::openpi::decode_frame(&b, max_frame)?)
+                }
+                Some(Message::Text(t)) => return Err(ServeError::Refused(t.to_string())),
+                _ => {}
+            }
+            if started.elapsed() > timeout {
+                return Err(ServeError::Timeout {
+                    what: "the inference server".into(),
+                    seconds: started.elapsed().as_secs_f64(),
+                });
+            }
+        }
+    }
+
+    /// One observation map in, the reply map out (an error text from the
+    /// server becomes [`ServeError::Refused`]).
+    pub fn infer(&mut self, obs: &rmpv::Value) -> Result<rmpv::Value, ServeError> {
+        self.conn
+            .send_binary(expo_wire::openpi::encode_value(obs))
+            .map_err(|e| ServeError::WebSocket(e.to_string()))?;
+        Self::read_value(&mut self.conn, self.max_frame, self.reply_timeout)
     }
 }

@@ -69,6 +69,14 @@ impl Conn {
         })
     }
 
+    /// How long one [`Self::poll`] waits for data (default [`POLL`]).
+    pub(crate) fn set_poll(&mut self, d: Duration) -> Result<(), ConnError> {
+        self.ws
+            .get_ref()
+            .set_read_timeout(Some(d))
+            .map_err(|e| ConnError::Other(format!("socket options: {e}")))
+    }
+
     /// One data message (binary or text) if one arrives within [`POLL`];
     /// keepalive frames are handled here. Also sends a ping when one is due
     /// and fails once the peer has been silent for `dead_after`.

@@ -19,6 +19,6 @@ mod conn;
 mod error;
 mod server;
 
-pub use client::{ActorOptions, RemoteLink};
+pub use client::{ActorOptions, OpenpiClient, RemoteLink, MAX_BATCH};
 pub use error::ServeError;
 pub use server::{fingerprint, ServeOptions, Server, ServerHandle};

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -319,15 +319,28 @@ fn connection(
     }
 }
 
-/// Waits for a learner reply while keeping the connection alive.
+/// Waits for a learner reply while keeping the connection alive: the
+/// reply channel is watched in slices of a few milliseconds, the socket
+/// between them with a 1 ms read, so a ready reply goes out at once.
 fn await_reply<T>(conn: &mut Conn, rx: &Receiver<T>, stop: &AtomicBool) -> Result<T, ConnError> {
+    conn.set_poll(Duration::from_millis(1))?;
+    let r = await_reply_polled(conn, rx, stop);
+    conn.set_poll(crate::conn::POLL)?;
+    r
+}
+
+fn await_reply_polled<T>(
+    conn: &mut Conn,
+    rx: &Receiver<T>,
+    stop: &AtomicBool,
+) -> Result<T, ConnError> {
     loop {
-        match rx.try_recv() {
+        match rx.recv_timeout(Duration::from_millis(5)) {
             Ok(v) => return Ok(v),
-            Err(TryRecvError::Disconnected) => {
+            Err(RecvTimeoutError::Disconnected) => {
                 return Err(ConnError::Other("the learner stopped".into()))
             }
-            Err(TryRecvError::Empty) => {}
+            Err(RecvTimeoutError::Timeout) => {}
         }
         if stop.load(Ordering::SeqCst) {
             return Err(ConnError::Other("server stopping".into()));

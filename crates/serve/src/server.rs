@@ -723,7 +723,7 @@ fn learner_thread(
                     eprintln!("actor {a} did not come back: episode {id} stored as truncated")
                 }
                 Ok(None) => {}
-                Err(e) => break_err(&e),
+                Err(e) => eprintln!("closing actor {a}'s episode failed: {e}"),
             }
         }
         let job = match jobs.recv_timeout(Duration::from_millis(50)) {
@@ -791,10 +791,6 @@ fn learner_thread(
     stop.store(true, Ordering::SeqCst);
     trainer.finish()?;
     result
-}
-
-fn break_err(e: &expo_learner::LearnerError) {
-    eprintln!("closing a vanished actor's episode failed: {e}");
 }
 
 fn handle(

@@ -579,3 +579,58 @@ fn a_silent_peer_is_dropped_within_the_deadline() {
     assert!(closed, "the server hung up on the silent peer");
     s.stop();
 }
+
+#[test]
+fn an_actor_that_does_not_come_back_has_its_episode_stored_as_cut_short() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |o| {
+        o.actor_grace = Duration::from_millis(300)
+    });
+    let (steps, _) = sim_steps(&cfg, 6);
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    assert!(matches!(
+        hello(&mut ws, &cfg, "gone"),
+        ServerMessage::Welcome { .. }
+    ));
+    ask(
+        &mut ws,
+        &ActorMessage::BeginEpisode {
+            episode: 0,
+            seed: 3,
+        },
+    );
+    let ack = ask(
+        &mut ws,
+        &ActorMessage::Steps {
+            episode: 0,
+            first_seq: 0,
+            steps: steps.clone(),
+        },
+    );
+    assert_eq!(
+        ack,
+        ServerMessage::Ack {
+            episode: 0,
+            durable: 6
+        }
+    );
+    drop(ws); // the actor dies mid-episode
+    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let t = Instant::now();
+    let stored = loop {
+        let (episodes, _) = store.load_complete().unwrap();
+        if let Some(e) = episodes.into_iter().find(|e| e.meta.actor.is_some()) {
+            break Some(e);
+        }
+        if t.elapsed() > Duration::from_secs(20) {
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let e = stored.expect("the episode was closed after the grace period");
+    assert_eq!(e.steps, steps, "every acknowledged step kept");
+    assert_eq!(e.final_observation, steps[5].observation);
+    s.stop();
+}

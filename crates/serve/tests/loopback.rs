@@ -634,3 +634,73 @@ fn an_actor_that_does_not_come_back_has_its_episode_stored_as_cut_short() {
     assert_eq!(e.final_observation, steps[5].observation);
     s.stop();
 }
+
+#[test]
+fn a_write_error_is_reported_and_earlier_episodes_stay_intact() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let (steps, last) = sim_steps(&cfg, 4);
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    assert!(matches!(
+        hello(&mut ws, &cfg, "w"),
+        ServerMessage::Welcome { .. }
+    ));
+    let episode = |ws: &mut Ws, n: u64| {
+        ask(
+            ws,
+            &ActorMessage::BeginEpisode {
+                episode: n,
+                seed: n,
+            },
+        );
+        ask(
+            ws,
+            &ActorMessage::Steps {
+                episode: n,
+                first_seq: 0,
+                steps: steps.clone(),
+            },
+        )
+    };
+    assert_eq!(
+        episode(&mut ws, 0),
+        ServerMessage::Ack {
+            episode: 0,
+            durable: 4
+        }
+    );
+    let stored = ask(
+        &mut ws,
+        &ActorMessage::EpisodeEnd {
+            episode: 0,
+            steps: 4,
+            outcome: Outcome::Failure,
+            final_observation: last.clone(),
+            stats: EpisodeStats::default(),
+        },
+    );
+    let ServerMessage::EpisodeStored { id, .. } = stored else {
+        panic!("{stored:?}")
+    };
+    let episodes = dir.path().join("replay/episodes");
+    let before = std::fs::read(episodes.join(format!("{id:08}.ep"))).unwrap();
+    // Make the next episode's file impossible to create.
+    std::fs::create_dir(episodes.join(format!("{:08}.ep", id + 1))).unwrap();
+    let r = episode(&mut ws, 1);
+    let (code, msg, _) = error_code(&r).unwrap();
+    assert_eq!(code, ErrorCode::Storage);
+    assert!(msg.contains(&format!("{:08}.ep", id + 1)), "{msg}");
+    // The server stops taking data instead of acknowledging it.
+    let err = s.thread.join().unwrap().unwrap_err();
+    assert!(
+        err.to_string().contains(&format!("{:08}.ep", id + 1)),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(episodes.join(format!("{id:08}.ep"))).unwrap(),
+        before
+    );
+    drop(ws);
+}

@@ -21,7 +21,9 @@ use expo_algos::AgentError;
 use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, StepRecord,
 };
-use expo_replay::{ChunkSpec, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader};
+use expo_replay::{
+    ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader,
+};
 use expo_sim::{expert_episode, CubePick, ScriptedExpert};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_chacha::ChaCha8Rng;
@@ -289,17 +291,17 @@ impl Trainer {
                 open_steps: BTreeMap::new(),
             },
         };
-        let mut state = state;
-        let open = reopen_remote_episodes(&buffer)?;
-        if resume {
-            count_remote_steps_since(&mut state, &buffer, &open);
-        }
         if resume && buffer.episodes().len() > state.buffer_episodes && state.phase != Phase::Sft {
             eprintln!(
                 "note: the replay holds {} episodes newer than the checkpoint; they are kept \
                  (nothing recorded is dropped) and the run continues from the checkpoint",
                 buffer.episodes().len() - state.buffer_episodes
             );
+        }
+        let mut state = state;
+        let open = reopen_remote_episodes(&buffer)?;
+        if resume {
+            count_remote_steps_since(&mut state, &buffer, &open);
         }
         let metrics =
             MetricsLog::append(&out.join("metrics.jsonl")).map_err(|e| LearnerError::Io {
@@ -699,13 +701,20 @@ fn reopen_remote_episodes(
 ) -> Result<BTreeMap<String, OpenEpisode>, LearnerError> {
     let mut open = BTreeMap::new();
     for &id in buffer.skipped_incomplete() {
-        let (writer, meta, steps) = buffer.reopen(id)?;
-        let Some(actor) = meta.actor.clone() else {
-            continue; // an in-process episode cut by a crash: the run redoes it
+        // An in-process episode cut by a crash stays as it is: the run redoes it.
+        let remote = match buffer.read_stored(id)? {
+            EpisodeFile::Incomplete { meta, .. } => {
+                meta.actor.is_some() && meta.kind == EpisodeKind::Online
+            }
+            EpisodeFile::Complete(_) => false,
         };
-        if meta.kind != EpisodeKind::Online {
+        if !remote {
             continue;
         }
+        let (writer, meta, steps) = buffer.reopen(id)?;
+        let Some(actor) = meta.actor.clone() else {
+            continue;
+        };
         open.insert(
             actor.actor,
             OpenEpisode {

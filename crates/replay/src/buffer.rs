@@ -314,6 +314,14 @@ impl ReplayBuffer {
         }
     }
 
+    /// Reads an episode file of the store as it is on disk.
+    pub fn read_stored(&self, id: u64) -> Result<EpisodeFile, BufferError> {
+        match &self.store {
+            Some(store) => Ok(store.read(id)?),
+            None => Err(BufferError::NoStore),
+        }
+    }
+
     /// Reopens an incomplete episode of the store (see [`EpisodeStore::reopen`]).
     pub fn reopen(
         &self,

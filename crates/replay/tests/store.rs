@@ -204,3 +204,43 @@ fn a_directory_that_is_not_a_store_is_named_in_the_error() {
     f.write_all(b"not json").unwrap();
     assert!(EpisodeStore::open(dir.path()).is_err());
 }
+
+#[test]
+fn an_unfinished_episode_is_continued_after_its_torn_tail_and_a_complete_one_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let e = episode(0, 5);
+    let mut w = store.begin(e.meta.clone()).unwrap();
+    for s in &e.steps[..3] {
+        w.append(s).unwrap();
+    }
+    w.sync().unwrap();
+    drop(w);
+    // Half a record at the tail, as a crash mid-write leaves it.
+    let path = store.episode_path(0);
+    let intact = std::fs::read(&path).unwrap();
+    OpenOptions::new()
+        .append(true)
+        .open(&path)
+        .unwrap()
+        .write_all(&[200, 0, 0, 0, 1, 2, 3])
+        .unwrap();
+    let (mut w, meta, steps) = store.reopen(0).unwrap();
+    assert_eq!(meta, e.meta);
+    assert_eq!(steps, e.steps[..3]);
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        intact,
+        "torn tail cut, nothing else"
+    );
+    for s in &e.steps[3..] {
+        w.append(s).unwrap();
+    }
+    w.finish(&e.final_observation).unwrap();
+    match store.read(0).unwrap() {
+        EpisodeFile::Complete(back) => assert_eq!(back, e),
+        EpisodeFile::Incomplete { .. } => panic!("continued episode not complete"),
+    }
+    let err = store.reopen(0).err().unwrap();
+    assert!(matches!(err, StoreError::Exists { id: 0, .. }), "{err}");
+}

@@ -13,7 +13,9 @@ use expo_core::{Env, Observation, ObservationSpec, StepRecord};
 use expo_learner::actor::{ActingStats, EpisodeEnd, Link};
 use expo_learner::train::Phase;
 use expo_learner::{TrainConfig, Trainer};
-use expo_wire::actor::{ActorMessage, ErrorCode, Outcome, ServerMessage, PROTOCOL_VERSION};
+use expo_wire::actor::{
+    ActorMessage, ActorStats, ErrorCode, Outcome, ServerMessage, PROTOCOL_VERSION,
+};
 use expo_wire::openpi::{self, ObservationKeys};
 use rmpv::Value;
 use tungstenite::handshake::server::{ErrorResponse, Request, Response};
@@ -94,16 +96,6 @@ enum Job {
         actor: String,
         generation: u64,
     },
-}
-
-/// Per-actor statistics, printed as actors come and go.
-#[derive(Clone, Debug, Default)]
-struct ActorStats {
-    steps: u64,
-    duplicates: u64,
-    episodes: u64,
-    successes: u64,
-    decisions: u64,
 }
 
 pub struct Server {
@@ -756,8 +748,7 @@ fn learner_thread(
                 }
             }
             Job::Actor { actor, msg, reply } => {
-                let st = stats.entry(actor.clone()).or_default();
-                let out = handle(&mut trainer, &actor, msg, st);
+                let out = handle(&mut trainer, &actor, msg, &mut stats);
                 match out {
                     Ok(m) => {
                         let _ = reply.send(m);
@@ -797,8 +788,23 @@ fn handle(
     trainer: &mut Trainer,
     actor: &str,
     msg: ActorMessage,
-    st: &mut ActorStats,
+    stats: &mut BTreeMap<String, ActorStats>,
 ) -> Result<ServerMessage, expo_learner::LearnerError> {
+    if let ActorMessage::StatsRequest = msg {
+        let s = trainer.state();
+        return Ok(ServerMessage::Stats {
+            online_steps: s.online_steps,
+            online_episodes: s.online_episodes,
+            updates: trainer.agent().updates(),
+            actors: stats.values().cloned().collect(),
+        });
+    }
+    let st = stats
+        .entry(actor.to_string())
+        .or_insert_with(|| ActorStats {
+            actor: actor.to_string(),
+            ..ActorStats::default()
+        });
     Ok(match msg {
         ActorMessage::BeginEpisode { episode, seed } => {
             let rejoin = matches!(trainer.open_episode(actor), Some((Some(e), _)) if e == episode);
@@ -908,7 +914,8 @@ fn handle(
         }
         ActorMessage::Hello { .. }
         | ActorMessage::ChunkRequest { .. }
-        | ActorMessage::Ping { .. } => ServerMessage::error(
+        | ActorMessage::Ping { .. }
+        | ActorMessage::StatsRequest => ServerMessage::error(
             ErrorCode::Internal,
             "routed to the learner by mistake",
             false,

@@ -350,6 +350,24 @@ fn resent_steps_are_deduplicated_and_a_reconnect_rejoins_the_episode() {
         },
     );
     assert_eq!(twice, ServerMessage::EpisodeStored { episode: 0, id });
+    // The server's own count: 8 stored, 3 resent steps dropped.
+    match ask(&mut ws, &ActorMessage::StatsRequest) {
+        ServerMessage::Stats {
+            online_steps,
+            online_episodes,
+            actors,
+            ..
+        } => {
+            assert_eq!((online_steps, online_episodes), (8, 1));
+            assert_eq!(actors.len(), 1);
+            let a = &actors[0];
+            assert_eq!(
+                (a.actor.as_str(), a.steps, a.duplicates, a.episodes),
+                ("r1", 8, 3, 1)
+            );
+        }
+        other => panic!("{other:?}"),
+    }
     drop(ws);
     s.stop();
     let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();

@@ -59,6 +59,21 @@ pub enum ActorMessage {
     },
     /// Keepalive; answered by `Pong`.
     Ping { nonce: u64 },
+    /// Asks for the run's and every actor's statistics; answered by `Stats`.
+    StatsRequest,
+}
+
+/// One actor's figures, as the server counts them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorStats {
+    pub actor: String,
+    /// Steps stored from this actor.
+    pub steps: u64,
+    /// Steps it sent again that the server already held (dropped).
+    pub duplicates: u64,
+    pub episodes: u64,
+    pub successes: u64,
+    pub decisions: u64,
 }
 
 /// How the actor acted in an episode (for the learner's metrics).
@@ -121,6 +136,12 @@ pub enum ServerMessage {
     },
     Pong {
         nonce: u64,
+    },
+    Stats {
+        online_steps: u64,
+        online_episodes: u64,
+        updates: u64,
+        actors: Vec<ActorStats>,
     },
     Error {
         code: ErrorCode,

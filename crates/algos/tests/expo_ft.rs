@@ -159,11 +159,12 @@ fn tiny_batch(n: usize) -> expo_algos::expo_ft::ChunkBatch {
 }
 
 #[test]
-fn the_base_step_draws_its_own_batch_only_when_training_on_successes() {
+fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
     use expo_algos::expo_ft::BatchPurpose;
-    for successful_only in [false, true] {
+    for (successful_only, base_steps) in [(false, 1), (true, 1), (false, 3), (true, 3)] {
         let mut cfg = tiny_config();
         cfg.base_successful_only = successful_only;
+        cfg.base_steps = base_steps;
         let layout = Layout {
             cameras: vec!["side".into()],
             proprio_dim: 3,
@@ -178,7 +179,9 @@ fn the_base_step_draws_its_own_batch_only_when_training_on_successes() {
             })
             .unwrap();
         let base_batches = asked.iter().filter(|p| **p == BatchPurpose::Base).count();
-        assert_eq!(base_batches, usize::from(successful_only));
+        // On all data the first base step reuses the critic's last minibatch.
+        let own = base_steps - usize::from(!successful_only);
+        assert_eq!(base_batches, own, "{successful_only} {base_steps}");
         assert_eq!(asked.len(), 2 + base_batches, "utd = 2 critic batches");
         assert!(info.critic_loss.is_finite() && info.base_loss > 0.0);
     }

@@ -1,15 +1,18 @@
 //! One server on loopback with real sockets: actors training together,
 //! resends, bad input, the openpi route, API keys and dead peers.
 
+mod common;
+
 use std::net::{SocketAddr, TcpStream};
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use common::tiny;
 use expo_core::{Action, Env, Observation, Source, StepRecord};
 use expo_learner::actor::SimActor;
-use expo_learner::{Schedule, TrainConfig, Trainer};
+use expo_learner::{TrainConfig, Trainer};
 use expo_replay::{EpisodeFile, EpisodeStore};
 use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeError, ServeOptions, Server};
 use expo_sim::CubePick;
@@ -27,36 +30,6 @@ static TORCH: Mutex<()> = Mutex::new(());
 
 fn torch_lock() -> MutexGuard<'static, ()> {
     TORCH.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn tiny(online_steps: u64) -> TrainConfig {
-    let mut cfg = TrainConfig::default();
-    cfg.task.image_size = 16;
-    cfg.task.time_limit = 24;
-    cfg.demos.episodes = 2;
-    cfg.sft.steps = 2;
-    cfg.online.steps = online_steps;
-    cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
-    cfg.eval.trials = 1;
-    cfg.eval.every = 1000;
-    let a = &mut cfg.agent;
-    a.horizon = 4;
-    a.replan = 4;
-    a.num_samples = 2;
-    a.utd = 1;
-    a.batch_size = 4;
-    a.base_steps = 1;
-    a.flow_steps = 2;
-    a.critic.members = 2;
-    a.critic.hidden = vec![16];
-    a.edit.hidden = vec![16];
-    a.critic_encoder.image.filters = 4;
-    a.critic_encoder.image.out_dim = 8;
-    a.critic_encoder.proprio_dim_out = 8;
-    a.base.horizon = 4;
-    a.base.hidden = vec![16];
-    a.base.encoder = a.critic_encoder.clone();
-    cfg
 }
 
 struct Running {

@@ -2,40 +2,14 @@
 //! Runs when scripts/setup.sh installed it into .deps/openpi-client;
 //! otherwise it says why it is skipped.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use expo_learner::{Schedule, TrainConfig, Trainer};
+use expo_learner::Trainer;
 use expo_serve::{ServeOptions, Server};
-
-fn tiny() -> TrainConfig {
-    let mut cfg = TrainConfig::default();
-    cfg.task.image_size = 16;
-    cfg.task.time_limit = 24;
-    cfg.demos.episodes = 2;
-    cfg.sft.steps = 2;
-    cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
-    cfg.eval.trials = 1;
-    let a = &mut cfg.agent;
-    a.horizon = 4;
-    a.replan = 4;
-    a.num_samples = 2;
-    a.utd = 1;
-    a.batch_size = 4;
-    a.base_steps = 1;
-    a.flow_steps = 2;
-    a.critic.members = 2;
-    a.critic.hidden = vec![16];
-    a.edit.hidden = vec![16];
-    a.critic_encoder.image.filters = 4;
-    a.critic_encoder.image.out_dim = 8;
-    a.critic_encoder.proprio_dim_out = 8;
-    a.base.horizon = 4;
-    a.base.hidden = vec![16];
-    a.base.encoder = a.critic_encoder.clone();
-    cfg
-}
 
 #[test]
 fn openpi_client_gets_actions_and_errors_from_the_server() {
@@ -49,7 +23,7 @@ fn openpi_client_gets_actions_and_errors_from_the_server() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let trainer = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    let trainer = Trainer::open(common::tiny(10_000), dir.path(), false, false).unwrap();
     let mut opts = ServeOptions::loopback(0);
     opts.dead_after = Duration::from_secs(30);
     let server = Server::bind(trainer, opts).unwrap();

@@ -694,6 +694,21 @@ struct OpenEpisode {
     steps: Vec<StepRecord>,
 }
 
+impl OpenEpisode {
+    fn meta(&self, actor: &str, id: u64) -> EpisodeMeta {
+        EpisodeMeta {
+            id,
+            task: "cube-pick".into(),
+            kind: EpisodeKind::Online,
+            seed: self.seed,
+            actor: self.actor_episode.map(|episode| ActorEpisode {
+                actor: actor.to_string(),
+                episode,
+            }),
+        }
+    }
+}
+
 /// Incomplete online episodes of remote actors, reopened so the actors can
 /// go on with them (or have them closed as truncated).
 fn reopen_remote_episodes(
@@ -797,24 +812,12 @@ impl Trainer {
     /// Appends one executed step to `actor`'s open episode (checked against
     /// the task's specs, written to the store), then the per-step schedule.
     pub fn record_for(&mut self, actor: &str, step: StepRecord) -> Result<(), LearnerError> {
-        let next_id = self.buffer.next_episode_id();
         let ep = self.open.get_mut(actor).ok_or_else(|| {
             LearnerError::Link(format!("actor {actor} sent a step outside an episode"))
         })?;
-        if ep.writer.is_none() && ep.id.is_none() {
+        if ep.id.is_none() {
             let id = self.buffer.reserve_id();
-            debug_assert_eq!(id, next_id);
-            let meta = EpisodeMeta {
-                id,
-                task: "cube-pick".into(),
-                kind: EpisodeKind::Online,
-                seed: ep.seed,
-                actor: ep.actor_episode.map(|episode| ActorEpisode {
-                    actor: actor.to_string(),
-                    episode,
-                }),
-            };
-            ep.writer = self.buffer.begin(meta)?;
+            ep.writer = self.buffer.begin(ep.meta(actor, id))?;
             ep.id = Some(id);
         }
         if let Some(w) = ep.writer.as_mut() {
@@ -851,20 +854,12 @@ impl Trainer {
         let id = ep.id.ok_or_else(|| {
             LearnerError::Link(format!("actor {actor} ended an episode without steps"))
         })?;
+        let meta = ep.meta(actor, id);
         if let Some(w) = ep.writer {
             w.finish(&end.final_observation)?;
         }
         let episode = Episode {
-            meta: EpisodeMeta {
-                id,
-                task: "cube-pick".into(),
-                kind: EpisodeKind::Online,
-                seed: ep.seed,
-                actor: ep.actor_episode.map(|episode| ActorEpisode {
-                    actor: actor.to_string(),
-                    episode,
-                }),
-            },
+            meta,
             steps: ep.steps,
             final_observation: end.final_observation,
         };

@@ -284,16 +284,24 @@ impl ReplayBuffer {
     /// store's specs and written durably before the buffer holds it; a
     /// refused episode leaves nothing on disk.
     pub fn insert(&mut self, episode: Episode) -> Result<(), BufferError> {
-        self.check(&episode)
+        self.check_insertable(&episode)?;
+        if let Some(store) = &self.store {
+            store.write_episode(&episode)?;
+        }
+        self.push(episode);
+        Ok(())
+    }
+
+    /// [`Self::check`], and against the store's specs when there is one.
+    fn check_insertable(&self, episode: &Episode) -> Result<(), BufferError> {
+        self.check(episode)
             .map_err(|problem| BufferError::InvalidEpisode {
                 id: episode.meta.id,
                 problem,
             })?;
         if let Some(store) = &self.store {
-            check_against_store(store.header(), &episode)?;
-            store.write_episode(&episode)?;
+            check_against_store(store.header(), episode)?;
         }
-        self.push(episode);
         Ok(())
     }
 
@@ -336,14 +344,7 @@ impl ReplayBuffer {
     /// Holds an episode that its writer already made durable in the store
     /// (the same checks as [`Self::insert`], nothing written).
     pub fn insert_written(&mut self, episode: Episode) -> Result<(), BufferError> {
-        self.check(&episode)
-            .map_err(|problem| BufferError::InvalidEpisode {
-                id: episode.meta.id,
-                problem,
-            })?;
-        if let Some(store) = &self.store {
-            check_against_store(store.header(), &episode)?;
-        }
+        self.check_insertable(&episode)?;
         self.skipped_incomplete.retain(|&id| id != episode.meta.id);
         self.push(episode);
         Ok(())

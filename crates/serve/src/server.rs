@@ -339,8 +339,7 @@ fn await_reply_polled<T>(
         }
         // Frames that arrive meanwhile are protocol errors for a strictly
         // request/reply peer; keepalives are handled inside poll.
-        if let Some(m) = conn.poll()? {
-            let _ = m;
+        if conn.poll()?.is_some() {
             return Err(ConnError::Other(
                 "a second request arrived before the reply to the first".into(),
             ));
@@ -440,7 +439,6 @@ fn actor_route(
     jobs: &Sender<Job>,
     stop: &AtomicBool,
 ) -> Result<(), ConnError> {
-    let limit = ctx.opts.max_frame;
     // Hello, within dead_after.
     let hello = loop {
         if stop.load(Ordering::SeqCst) {
@@ -450,78 +448,19 @@ fn actor_route(
             break m;
         }
     };
-    let (actor, generation) = match hello {
-        Message::Binary(b) => match ActorMessage::decode(&b, limit) {
-            Ok(ActorMessage::Hello {
-                protocol,
-                fingerprint,
-                actor,
-            }) => {
-                if protocol != PROTOCOL_VERSION {
-                    let e = expo_wire::WireError::Version {
-                        got: protocol,
-                        expected: PROTOCOL_VERSION,
-                    };
-                    send_msg(
-                        &mut conn,
-                        &ServerMessage::error(ErrorCode::Version, e, true),
-                    )?;
-                    conn.close("protocol version");
-                    return Ok(());
-                }
-                if fingerprint != ctx.fingerprint {
-                    let e = format!(
-                        "config fingerprint {fingerprint} differs from the server's {}: run the \
-                         actor with the server's task config (same task, image size, H and C)",
-                        ctx.fingerprint
-                    );
-                    send_msg(
-                        &mut conn,
-                        &ServerMessage::error(ErrorCode::Fingerprint, e, true),
-                    )?;
-                    conn.close("fingerprint");
-                    return Ok(());
-                }
-                if actor.is_empty() || actor.len() > 64 {
-                    let e = "actor id must be 1 to 64 characters";
-                    send_msg(
-                        &mut conn,
-                        &ServerMessage::error(ErrorCode::Malformed, e, true),
-                    )?;
-                    conn.close("actor id");
-                    return Ok(());
-                }
-                let mut gens = ctx.generations.lock().unwrap_or_else(|e| e.into_inner());
-                let g = gens.entry(actor.clone()).or_insert(0);
-                *g += 1;
-                (actor, *g)
-            }
-            Ok(_) => {
-                let e = "the first message must be Hello";
-                send_msg(
-                    &mut conn,
-                    &ServerMessage::error(ErrorCode::Malformed, e, true),
-                )?;
-                conn.close("no hello");
-                return Ok(());
-            }
-            Err(e) => {
-                send_msg(
-                    &mut conn,
-                    &ServerMessage::error(ErrorCode::Malformed, e, true),
-                )?;
-                conn.close("malformed hello");
-                return Ok(());
-            }
-        },
-        _ => {
-            send_msg(
-                &mut conn,
-                &ServerMessage::error(ErrorCode::Malformed, "expected a binary Hello", true),
-            )?;
-            conn.close("text frame");
+    let actor = match check_hello(&hello, ctx) {
+        Ok(actor) => actor,
+        Err((code, why, reason)) => {
+            send_msg(&mut conn, &ServerMessage::error(code, why, true))?;
+            conn.close(reason);
             return Ok(());
         }
+    };
+    let generation = {
+        let mut gens = ctx.generations.lock().unwrap_or_else(|e| e.into_inner());
+        let g = gens.entry(actor.clone()).or_insert(0);
+        *g += 1;
+        *g
     };
     eprintln!("actor {actor} connected from {peer}");
     let result = serve_actor(&mut conn, &actor, generation, ctx, jobs, stop);
@@ -538,6 +477,55 @@ fn actor_route(
             eprintln!("actor {actor} dropped: {e}");
             Err(e)
         }
+    }
+}
+
+/// The actor's name from a valid first message, or why it is refused:
+/// (code, message for the peer, close reason).
+fn check_hello(
+    hello: &Message,
+    ctx: &ConnCtx,
+) -> Result<String, (ErrorCode, String, &'static str)> {
+    let Message::Binary(b) = hello else {
+        return Err((
+            ErrorCode::Malformed,
+            "expected a binary Hello".into(),
+            "text frame",
+        ));
+    };
+    match ActorMessage::decode(b, ctx.opts.max_frame) {
+        Ok(ActorMessage::Hello {
+            protocol,
+            fingerprint,
+            actor,
+        }) => {
+            if protocol != PROTOCOL_VERSION {
+                let e = expo_wire::WireError::Version {
+                    got: protocol,
+                    expected: PROTOCOL_VERSION,
+                };
+                return Err((ErrorCode::Version, e.to_string(), "protocol version"));
+            }
+            if fingerprint != ctx.fingerprint {
+                let e = format!(
+                    "config fingerprint {fingerprint} differs from the server's {}: run the \
+                     actor with the server's task config (same task, image size, H and C)",
+                    ctx.fingerprint
+                );
+                return Err((ErrorCode::Fingerprint, e, "fingerprint"));
+            }
+            if actor.is_empty() || actor.len() > 64 {
+                let e = "actor id must be 1 to 64 characters".to_string();
+                return Err((ErrorCode::Malformed, e, "actor id"));
+            }
+            Ok(actor)
+        }
+        Ok(_) => Err((
+            ErrorCode::Malformed,
+            "the first message must be Hello".into(),
+            "no hello",
+        )),
+        Err(e) => Err((ErrorCode::Malformed, e.to_string(), "malformed hello")),
     }
 }
 

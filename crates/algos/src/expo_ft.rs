@@ -502,72 +502,17 @@ impl ExpoFt {
         &mut self.rng
     }
 
-    /// Reseeds libtorch's generator from the agent's RNG, so every random
-    /// tensor is a function of state the checkpoint holds.
-    fn reseed_torch(&mut self) {
-        tch::manual_seed((self.rng.next_u64() >> 1) as i64);
-    }
-
-    fn target_members(&mut self) -> Tensor {
-        let e = self.cfg.critic.members as usize;
-        let k = self.cfg.target_subsample;
-        let idx: Vec<i64> = sample_indices(&mut self.rng, e, k)
-            .into_iter()
-            .map(|i| i as i64)
-            .collect();
-        Tensor::from_slice(&idx).to_device(self.device)
-    }
-
-    /// Edits base chunks with the edit policy: `features [B*n, F]` (detached),
-    /// `base [B*n, C*A]` -> (edited chunk, log-prob of the edit `[B*n]`).
-    fn edit_chunks(
-        &self,
-        features: &Tensor,
-        base: &Tensor,
-        deterministic: bool,
-    ) -> Result<(Tensor, Tensor), AgentError> {
-        let x = Tensor::cat(&[features, base], 1);
-        let s = self.edit.sample(&x, deterministic)?;
-        let edited = (base + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
-        let log_prob = scaled_edit_log_prob(&s.log_prob, base.size()[1], self.cfg.edit_scale);
-        Ok((edited, log_prob))
-    }
-
-    /// OTF selection among `base [B*N, C*A]` and their edits, scored by the
-    /// minimum over `members` of `critic`'s Q on `score_features [B, F]`;
-    /// the edit policy sees `edit_features [B, F]`.
-    fn otf(
-        &self,
-        critic: &Critic,
-        score_features: &Tensor,
-        edit_features: &Tensor,
-        base: &Tensor,
-        members: &Tensor,
-    ) -> Result<OtfChoice, AgentError> {
-        let b = score_features.size()[0];
-        let n = self.cfg.num_samples as i64;
-        let d = base.size()[1];
-        let edit_in = edit_features.repeat_interleave_self_int(n, 0, None);
-        let (edited, _) = self.edit_chunks(&edit_in, base, false)?;
-        // Candidates [B, 2N, D]: the N base chunks, then their N edits.
-        let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
-        let flat = candidates.view([b * 2 * n, d]);
-        let feats = score_features.repeat_interleave_self_int(2 * n, 0, None);
-        let j = members.size()[0];
-        let q = critic
-            .q_members(&feats, &flat, members)?
-            .view([j, b, 2 * n]);
-        let all = Tensor::arange(j, (Kind::Int64, q.device()));
-        let (best, value) = otf_select(&q, &all);
-        let chunk = candidates
-            .gather(1, &best.view([b, 1, 1]).expand([b, 1, d], false), false)
-            .squeeze_dim(1);
-        let edited = best.ge(n).to_kind(Kind::Float);
-        Ok(OtfChoice {
-            chunk,
-            value,
-            edited,
-        })
+    /// The networks acting reads, borrowed.
+    fn nets(&self) -> ActingNets<'_> {
+        ActingNets {
+            cfg: &self.cfg,
+            layout: &self.layout,
+            device: self.device,
+            base: &self.base,
+            critic: &self.critic,
+            critic_target: &self.critic_target,
+            edit: &self.edit,
+        }
     }
 
     /// One critic step on `batch` (already sampled); returns (loss, q mean,
@@ -575,7 +520,7 @@ impl ExpoFt {
     fn critic_step(&mut self, batch: &ChunkBatch) -> Result<(UpdateInfo, ObsTensors), AgentError> {
         let obs = batch.obs.augmented(&self.cfg.augment);
         let next = batch.next_obs.augmented(&self.cfg.augment);
-        let members = self.target_members();
+        let members = target_members(&mut self.rng, &self.cfg, self.device);
         let n = self.cfg.num_samples as i64;
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         let (target, edited_share) = tch::no_grad(|| -> Result<(Tensor, f64), AgentError> {
@@ -586,7 +531,7 @@ impl ExpoFt {
             let base = self
                 .base_target
                 .propose(&next, n, c, self.cfg.flow_steps, a)?;
-            let choice = self.otf(
+            let choice = self.nets().otf(
                 &self.critic_target,
                 &score_features,
                 &score_features,
@@ -630,7 +575,7 @@ impl ExpoFt {
             let b = self.base.propose(obs, 1, c, self.cfg.flow_steps, a)?;
             Ok((f, b))
         })?;
-        let (edited, log_prob) = self.edit_chunks(&features, &base, false)?;
+        let (edited, log_prob) = self.nets().edit_chunks(&features, &base, false)?;
         let q = self
             .critic
             .q_values(&features, &edited)?
@@ -658,7 +603,7 @@ impl ExpoFt {
     where
         F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
     {
-        self.reseed_torch();
+        reseed_torch(&mut self.rng);
         let mut sums = UpdateInfo::default();
         let mut last = None;
         for _ in 0..self.cfg.utd {
@@ -702,7 +647,7 @@ impl ExpoFt {
     /// Supervised flow-matching step of the base policy alone (the SFT
     /// phase). Returns the loss.
     pub fn sft_step(&mut self, batch: &ChunkBatch) -> Result<f64, AgentError> {
-        self.reseed_torch();
+        reseed_torch(&mut self.rng);
         let obs = batch.obs.augmented(&self.cfg.augment);
         let features = self.base.policy.encode(&obs.images, &obs.proprio)?;
         let loss = self
@@ -721,33 +666,38 @@ impl ExpoFt {
     /// One decision for one observation: OTF over N base samples and their
     /// edits, scored by the minimum of a random pair of target Q-nets.
     pub fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
-        self.reseed_torch();
-        let members = self.target_members();
-        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
-        let (c, a) = (self.cfg.replan, self.layout.action_dim);
-        let n = self.cfg.num_samples as i64;
-        tch::no_grad(|| {
-            let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
-            let score = self.critic_target.features(&t)?;
-            let edit = self.critic.features(&t)?;
-            let choice = self.otf(&self.critic_target, &score, &edit, &base, &members)?;
-            Ok(Decision {
-                chunk: Vec::<f32>::try_from(&choice.chunk.view([-1]))?,
-                edited: choice.edited.double_value(&[0]) > 0.5,
-                q: choice.value.double_value(&[0]) as f32,
-            })
-        })
+        reseed_torch(&mut self.rng);
+        let members = target_members(&mut self.rng, &self.cfg, self.device);
+        self.nets().act(obs, &members)
     }
 
     /// The base policy alone (no critic, no edit): the SFT policy's action.
     pub fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
-        self.reseed_torch();
-        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
-        let (c, a) = (self.cfg.replan, self.layout.action_dim);
-        tch::no_grad(|| {
-            let chunk = self.base.propose(&t, 1, c, self.cfg.flow_steps, a)?;
-            Ok(Vec::<f32>::try_from(&chunk.view([-1]))?)
-        })
+        reseed_torch(&mut self.rng);
+        self.nets().act_base(obs)
+    }
+
+    /// A copy of the acting networks (base, critic, target critic, edit
+    /// policy) as they are now, with its own RNG: what an acting thread
+    /// uses while updates go on elsewhere.
+    pub fn acting_copy(&self, seed: u64) -> Result<OtfPolicy, AgentError> {
+        let mut p = OtfPolicy::new(self.cfg.clone(), self.layout.clone(), seed, self.device)?;
+        self.publish_into(&mut p)?;
+        Ok(p)
+    }
+
+    /// Copies the acting networks into `policy` (no allocation) and stamps
+    /// it with the number of update rounds behind these weights.
+    pub fn publish_into(&self, policy: &mut OtfPolicy) -> Result<(), AgentError> {
+        policy.copy_nets(
+            [
+                &self.base_vs,
+                &self.critic_vs,
+                &self.critic_target_vs,
+                &self.edit_vs,
+            ],
+            self.updates,
+        )
     }
 
     /// Every network and optimiser, by file stem, for checkpoints.
@@ -810,6 +760,270 @@ impl ExpoFt {
 pub struct AgentCounters {
     pub updates: u64,
     pub rng: ChaCha8Rng,
+}
+
+/// Reseeds libtorch's generator from `rng`, so every random tensor is a
+/// function of state the checkpoint holds.
+fn reseed_torch(rng: &mut ChaCha8Rng) {
+    tch::manual_seed((rng.next_u64() >> 1) as i64);
+}
+
+/// A random subset of `target_subsample` ensemble members, as indices.
+fn target_members(rng: &mut ChaCha8Rng, cfg: &ExpoFtConfig, device: Device) -> Tensor {
+    let e = cfg.critic.members as usize;
+    let idx: Vec<i64> = sample_indices(rng, e, cfg.target_subsample)
+        .into_iter()
+        .map(|i| i as i64)
+        .collect();
+    Tensor::from_slice(&idx).to_device(device)
+}
+
+/// The networks acting reads (and the TD target's OTF), borrowed from the
+/// agent or from a published [`OtfPolicy`].
+struct ActingNets<'a> {
+    cfg: &'a ExpoFtConfig,
+    layout: &'a Layout,
+    device: Device,
+    base: &'a Base,
+    critic: &'a Critic,
+    critic_target: &'a Critic,
+    edit: &'a TanhGaussian,
+}
+
+impl ActingNets<'_> {
+    /// Edits base chunks with the edit policy: `features [B*n, F]` (detached),
+    /// `base [B*n, C*A]` -> (edited chunk, log-prob of the edit `[B*n]`).
+    fn edit_chunks(
+        &self,
+        features: &Tensor,
+        base: &Tensor,
+        deterministic: bool,
+    ) -> Result<(Tensor, Tensor), AgentError> {
+        let x = Tensor::cat(&[features, base], 1);
+        let s = self.edit.sample(&x, deterministic)?;
+        let edited = (base + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
+        let log_prob = scaled_edit_log_prob(&s.log_prob, base.size()[1], self.cfg.edit_scale);
+        Ok((edited, log_prob))
+    }
+
+    /// OTF selection among `base [B*N, C*A]` and their edits, scored by the
+    /// minimum over `members` of `critic`'s Q on `score_features [B, F]`;
+    /// the edit policy sees `edit_features [B, F]`.
+    fn otf(
+        &self,
+        critic: &Critic,
+        score_features: &Tensor,
+        edit_features: &Tensor,
+        base: &Tensor,
+        members: &Tensor,
+    ) -> Result<OtfChoice, AgentError> {
+        let b = score_features.size()[0];
+        let n = self.cfg.num_samples as i64;
+        let d = base.size()[1];
+        let edit_in = edit_features.repeat_interleave_self_int(n, 0, None);
+        let (edited, _) = self.edit_chunks(&edit_in, base, false)?;
+        // Candidates [B, 2N, D]: the N base chunks, then their N edits.
+        let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
+        let flat = candidates.view([b * 2 * n, d]);
+        let feats = score_features.repeat_interleave_self_int(2 * n, 0, None);
+        let j = members.size()[0];
+        let q = critic
+            .q_members(&feats, &flat, members)?
+            .view([j, b, 2 * n]);
+        let all = Tensor::arange(j, (Kind::Int64, q.device()));
+        let (best, value) = otf_select(&q, &all);
+        let chunk = candidates
+            .gather(1, &best.view([b, 1, 1]).expand([b, 1, d], false), false)
+            .squeeze_dim(1);
+        let edited = best.ge(n).to_kind(Kind::Float);
+        Ok(OtfChoice {
+            chunk,
+            value,
+            edited,
+        })
+    }
+
+    /// One OTF decision for one observation, scored by `members` of the
+    /// target critic.
+    fn act(&self, obs: &Observation, members: &Tensor) -> Result<Decision, AgentError> {
+        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        let n = self.cfg.num_samples as i64;
+        tch::no_grad(|| {
+            let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
+            let score = self.critic_target.features(&t)?;
+            let edit = self.critic.features(&t)?;
+            let choice = self.otf(self.critic_target, &score, &edit, &base, members)?;
+            Ok(Decision {
+                chunk: Vec::<f32>::try_from(&choice.chunk.view([-1]))?,
+                edited: choice.edited.double_value(&[0]) > 0.5,
+                q: choice.value.double_value(&[0]) as f32,
+            })
+        })
+    }
+
+    fn act_base(&self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
+        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        tch::no_grad(|| {
+            let chunk = self.base.propose(&t, 1, c, self.cfg.flow_steps, a)?;
+            Ok(Vec::<f32>::try_from(&chunk.view([-1]))?)
+        })
+    }
+}
+
+/// A published copy of the agent's acting networks with its own RNG: the
+/// policy an acting thread uses while update rounds run on another thread
+/// (the asynchronous schedule). It never trains; [`ExpoFt::publish_into`]
+/// refreshes its weights in place.
+pub struct OtfPolicy {
+    cfg: ExpoFtConfig,
+    layout: Layout,
+    device: Device,
+    base_vs: VarStore,
+    base: Base,
+    critic_vs: VarStore,
+    critic: Critic,
+    critic_target_vs: VarStore,
+    critic_target: Critic,
+    edit_vs: VarStore,
+    edit: TanhGaussian,
+    rng: ChaCha8Rng,
+    version: u64,
+}
+
+impl OtfPolicy {
+    fn new(
+        cfg: ExpoFtConfig,
+        layout: Layout,
+        seed: u64,
+        device: Device,
+    ) -> Result<Self, AgentError> {
+        let mut base_vs = VarStore::new(device);
+        let base = Base::new(&base_vs, &layout, &cfg)?;
+        let mut critic_vs = VarStore::new(device);
+        let critic = Critic::new(&critic_vs, &layout, &cfg)?;
+        let mut critic_target_vs = VarStore::new(device);
+        let critic_target = Critic::new(&critic_target_vs, &layout, &cfg)?;
+        let mut edit_vs = VarStore::new(device);
+        let feat = critic.encoder.out_dim();
+        let chunk = layout.chunk_dim(cfg.replan);
+        let edit = TanhGaussian::new(edit_vs.root() / "edit", feat + chunk, chunk, &cfg.edit)?;
+        for vs in [
+            &mut base_vs,
+            &mut critic_vs,
+            &mut critic_target_vs,
+            &mut edit_vs,
+        ] {
+            vs.freeze();
+        }
+        Ok(Self {
+            cfg,
+            layout,
+            device,
+            base_vs,
+            base,
+            critic_vs,
+            critic,
+            critic_target_vs,
+            critic_target,
+            edit_vs,
+            edit,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            version: 0,
+        })
+    }
+
+    fn nets(&self) -> ActingNets<'_> {
+        ActingNets {
+            cfg: &self.cfg,
+            layout: &self.layout,
+            device: self.device,
+            base: &self.base,
+            critic: &self.critic,
+            critic_target: &self.critic_target,
+            edit: &self.edit,
+        }
+    }
+
+    /// Copies `[base, critic, critic target, edit]` weights in.
+    fn copy_nets(&mut self, from: [&VarStore; 4], version: u64) -> Result<(), AgentError> {
+        let to = [
+            &self.base_vs,
+            &self.critic_vs,
+            &self.critic_target_vs,
+            &self.edit_vs,
+        ];
+        for (t, f) in to.into_iter().zip(from) {
+            expo_nets::hard_copy(t, f)?;
+        }
+        self.version = version;
+        Ok(())
+    }
+
+    /// Copies another published policy's weights (and version) in.
+    pub fn copy_from(&mut self, other: &OtfPolicy) -> Result<(), AgentError> {
+        self.copy_nets(
+            [
+                &other.base_vs,
+                &other.critic_vs,
+                &other.critic_target_vs,
+                &other.edit_vs,
+            ],
+            other.version,
+        )
+    }
+
+    /// Update rounds the agent had done when these weights were published.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    pub fn config(&self) -> &ExpoFtConfig {
+        &self.cfg
+    }
+
+    /// The agent's RNG stream for acting (tests align two policies with it).
+    pub fn rng_mut(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+}
+
+/// What evaluation and acting need of a policy: the agent itself (the
+/// synchronous schedules) or a published copy ([`OtfPolicy`]).
+pub trait Acting {
+    /// One OTF decision (the chunk to execute, `C` actions).
+    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError>;
+    /// The base policy alone.
+    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError>;
+    fn config(&self) -> &ExpoFtConfig;
+}
+
+impl Acting for ExpoFt {
+    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+        ExpoFt::act(self, obs)
+    }
+    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
+        ExpoFt::act_base(self, obs)
+    }
+    fn config(&self) -> &ExpoFtConfig {
+        ExpoFt::config(self)
+    }
+}
+
+impl Acting for OtfPolicy {
+    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+        reseed_torch(&mut self.rng);
+        let members = target_members(&mut self.rng, &self.cfg, self.device);
+        self.nets().act(obs, &members)
+    }
+    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
+        reseed_torch(&mut self.rng);
+        self.nets().act_base(obs)
+    }
+    fn config(&self) -> &ExpoFtConfig {
+        &self.cfg
+    }
 }
 
 /// OTF's core: given candidate scores `[E, B, K]` of every ensemble member

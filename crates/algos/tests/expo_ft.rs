@@ -6,6 +6,14 @@ use expo_algos::expo_ft::{
 use expo_nets::tanh_gaussian_log_prob;
 use tch::{Device, Tensor};
 
+/// libtorch's generator is global to the process: tests that draw from it
+/// take turns, so a reseeded draw is the draw the test expects.
+static TORCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn torch_lock() -> std::sync::MutexGuard<'static, ()> {
+    TORCH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn t(v: &[f32]) -> Tensor {
     Tensor::from_slice(v)
 }
@@ -115,6 +123,7 @@ fn inconsistent_configs_are_refused_with_the_reason() {
 
 #[test]
 fn acting_returns_c_actions_within_bounds() {
+    let _t = torch_lock();
     let layout = Layout {
         cameras: vec!["side".into()],
         proprio_dim: 3,
@@ -160,6 +169,7 @@ fn tiny_batch(n: usize) -> expo_algos::expo_ft::ChunkBatch {
 
 #[test]
 fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
+    let _t = torch_lock();
     use expo_algos::expo_ft::BatchPurpose;
     for (successful_only, base_steps) in [(false, 1), (true, 1), (false, 3), (true, 3)] {
         let mut cfg = tiny_config();
@@ -185,4 +195,50 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
         assert_eq!(asked.len(), 2 + base_batches, "utd = 2 critic batches");
         assert!(info.critic_loss.is_finite() && info.base_loss > 0.0);
     }
+}
+
+#[test]
+fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
+    use expo_algos::expo_ft::Acting;
+    let _t = torch_lock();
+    let layout = Layout {
+        cameras: vec!["side".into()],
+        proprio_dim: 3,
+        action_dim: 2,
+    };
+    let mut agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
+    let mut cameras = std::collections::BTreeMap::new();
+    cameras.insert("side".to_string(), expo_core::Image::black(16, 16));
+    let obs = expo_core::Observation {
+        cameras,
+        proprio: vec![0.1, 0.2, 0.3],
+    };
+    let mut copy = agent.acting_copy(7).unwrap();
+    assert_eq!(copy.version(), 0);
+    // Same weights and the same RNG state: the same decision, bit for bit.
+    let same = |agent: &mut ExpoFt, copy: &mut expo_algos::expo_ft::OtfPolicy| {
+        *copy.rng_mut() = agent.rng().clone();
+        let (a, b) = (agent.act(&obs).unwrap(), Acting::act(copy, &obs).unwrap());
+        (a.chunk == b.chunk && a.q == b.q, a.chunk, b.chunk)
+    };
+    let (eq, a, b) = same(&mut agent, &mut copy);
+    assert!(eq, "{a:?} vs {b:?}");
+    agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+    let (eq, _, _) = same(&mut agent, &mut copy);
+    assert!(!eq, "the copy must keep the old weights until published");
+    agent.publish_into(&mut copy).unwrap();
+    assert_eq!(copy.version(), 1);
+    let (eq, a, b) = same(&mut agent, &mut copy);
+    assert!(eq, "after publishing: {a:?} vs {b:?}");
+    // A copy of the copy carries the weights and the version.
+    let mut second = agent.acting_copy(9).unwrap();
+    agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+    second.copy_from(&copy).unwrap();
+    assert_eq!(second.version(), 1);
+    *second.rng_mut() = copy.rng_mut().clone();
+    let (x, y) = (
+        Acting::act(&mut second, &obs).unwrap(),
+        Acting::act(&mut copy, &obs).unwrap(),
+    );
+    assert_eq!(x.chunk, y.chunk);
 }

@@ -64,6 +64,10 @@ pub enum Schedule {
     PerStep { every: usize },
     /// `rounds` update rounds after every `episodes` episodes.
     EveryEpisodes { episodes: usize, rounds: usize },
+    /// Update rounds on their own thread while acting goes on; decisions
+    /// use the newest published weights. At most one round per `every`
+    /// online env steps (the per-step budget, without the wait).
+    Async { every: usize },
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -147,7 +151,9 @@ impl TrainConfig {
             Schedule::PerEpisode { rounds: 0 } | Schedule::EveryEpisodes { rounds: 0, .. } => {
                 bad("online.schedule.rounds must be at least 1")
             }
-            Schedule::PerStep { every: 0 } | Schedule::EveryEpisodes { episodes: 0, .. } => {
+            Schedule::PerStep { every: 0 }
+            | Schedule::Async { every: 0 }
+            | Schedule::EveryEpisodes { episodes: 0, .. } => {
                 bad("online.schedule.every / episodes must be at least 1")
             }
             _ => Ok(()),

@@ -6,6 +6,7 @@ pub mod config;
 pub mod metrics;
 pub mod plot;
 pub mod train;
+mod updater;
 
 pub use config::{Schedule, TrainConfig};
 pub use train::{evaluate, write_curves, EvalOutcome, Limits, TrainSummary, Trainer};

@@ -14,9 +14,10 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
-use expo_algos::expo_ft::{BatchPurpose, ChunkBatch, Decision, ExpoFt, Layout, UpdateInfo};
+use expo_algos::expo_ft::{Acting, ChunkBatch, Decision, ExpoFt, Layout, OtfPolicy, UpdateInfo};
 use expo_algos::AgentError;
 use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, StepRecord,
@@ -34,6 +35,7 @@ use crate::actor::{ActingStats, EpisodeEnd, EpisodeTicket, Link, SimActor};
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
+use crate::updater::{lock, read, Plan, Sampling, Updater};
 use crate::{checkpoint, LearnerError, TrainConfig};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of
@@ -109,6 +111,11 @@ pub struct EpisodeMetrics {
     pub edited_share_acting: f64,
     pub q_acting: f64,
     pub updates: u64,
+    /// Update rounds behind the weights acting used at the episode's end:
+    /// equal to `updates` in the synchronous schedules, at most a round or
+    /// two behind under the asynchronous one.
+    #[serde(default)]
+    pub acting_version: u64,
     #[serde(flatten)]
     pub update: Option<UpdateInfo>,
     pub wall_s: f64,
@@ -137,9 +144,11 @@ pub(crate) const STREAM_ONLINE: u64 = 2;
 pub(crate) const STREAM_HUMAN: u64 = 3;
 pub(crate) const STREAM_WATCH: u64 = 4;
 const STREAM_EXPERT: u64 = 5;
+const STREAM_ACTING: u64 = 6;
+const STREAM_EVAL: u64 = 7;
 
 /// Draws a minibatch of chunk transitions.
-fn sample_batch(
+pub(crate) fn sample_batch(
     buffer: &ReplayBuffer,
     spec: &ChunkSpec,
     from: SampleFrom,
@@ -173,7 +182,7 @@ pub struct EvalOutcome {
 /// Runs `trials` evaluation episodes without interventions, on the fixed
 /// evaluation seeds.
 pub fn evaluate(
-    agent: &mut ExpoFt,
+    agent: &mut dyn Acting,
     env: &mut CubePick,
     trials: usize,
     base_only: bool,
@@ -221,8 +230,16 @@ pub struct Trainer {
     /// trainer as its link).
     actor: Option<SimActor>,
     eval_env: CubePick,
-    agent: ExpoFt,
-    buffer: ReplayBuffer,
+    /// Locked by the update thread for one round at a time under the
+    /// asynchronous schedule; uncontended otherwise.
+    agent: Arc<Mutex<ExpoFt>>,
+    /// Read-locked per minibatch by update rounds.
+    buffer: Arc<RwLock<ReplayBuffer>>,
+    /// The update thread of the asynchronous schedule, while it runs.
+    updater: Option<Updater>,
+    /// What evaluations act with under the asynchronous schedule: a copy of
+    /// the published policy taken when the evaluation starts.
+    eval_policy: Option<OtfPolicy>,
     state: TrainerState,
     metrics: MetricsLog,
     evals: MetricsLog,
@@ -328,8 +345,10 @@ impl Trainer {
             out: out.to_path_buf(),
             actor: Some(actor),
             eval_env,
-            agent,
-            buffer,
+            agent: Arc::new(Mutex::new(agent)),
+            buffer: Arc::new(RwLock::new(buffer)),
+            updater: None,
+            eval_policy: None,
             state,
             metrics,
             evals,
@@ -342,16 +361,40 @@ impl Trainer {
         })
     }
 
-    pub fn agent(&self) -> &ExpoFt {
-        &self.agent
+    /// The agent (under the asynchronous schedule this waits for the
+    /// update round in progress).
+    pub fn agent(&self) -> MutexGuard<'_, ExpoFt> {
+        lock(&self.agent)
+    }
+
+    /// Update rounds done so far, without waiting for a round.
+    pub fn updates(&self) -> u64 {
+        match &self.updater {
+            Some(u) => u.shared.updates.load(std::sync::atomic::Ordering::SeqCst),
+            None => self.agent().updates(),
+        }
+    }
+
+    /// Update rounds behind the weights decisions use now.
+    pub fn acting_version(&self) -> u64 {
+        match &self.updater {
+            Some(u) => lock(&u.shared.policy).version(),
+            None => self.agent().updates(),
+        }
     }
 
     pub fn state(&self) -> &TrainerState {
         &self.state
     }
 
-    pub fn buffer(&self) -> &ReplayBuffer {
-        &self.buffer
+    pub fn buffer(&self) -> RwLockReadGuard<'_, ReplayBuffer> {
+        read(&self.buffer)
+    }
+
+    fn buffer_mut(&self) -> RwLockWriteGuard<'_, ReplayBuffer> {
+        self.buffer
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     fn wall(&self) -> f64 {
@@ -369,7 +412,7 @@ impl Trainer {
     fn collect_demos(&mut self) -> Result<(), LearnerError> {
         let want = self.cfg.demos.episodes;
         let mut attempt = 0u64;
-        while self.buffer.num_episodes(SampleFrom::Demonstrations) < want {
+        while self.buffer().num_episodes(SampleFrom::Demonstrations) < want {
             if attempt > 20 * want as u64 {
                 return Err(LearnerError::Config(format!(
                     "the expert failed {attempt} attempts at recording {want} demonstrations: \
@@ -384,7 +427,7 @@ impl Trainer {
             )?;
             attempt += 1;
             let meta = EpisodeMeta {
-                id: self.buffer.next_episode_id(),
+                id: self.buffer().next_episode_id(),
                 task: "cube-pick".into(),
                 kind: EpisodeKind::Demonstration,
                 seed,
@@ -397,7 +440,7 @@ impl Trainer {
                 .unwrap_or(&mut self.eval_env);
             let episode = expert_episode(env, &mut expert, meta)?;
             if episode.success() {
-                self.buffer.insert(episode)?;
+                self.buffer_mut().insert(episode)?;
             }
         }
         Ok(())
@@ -414,20 +457,21 @@ impl Trainer {
             b
         });
         let spec = self.cfg.agent.chunk_spec();
-        let cameras = self.agent.layout().cameras.clone();
+        let mut agent = lock(&self.agent);
+        let cameras = agent.layout().cameras.clone();
         let n = self.cfg.agent.batch_size;
         let mut loss = 0.0;
         for i in 0..steps {
             let batch = sample_batch(
-                &self.buffer,
+                &read(&self.buffer),
                 &spec,
                 SampleFrom::Demonstrations,
                 None,
                 &cameras,
-                self.agent.rng(),
+                agent.rng(),
                 n,
             )?;
-            loss = self.agent.sft_step(&batch)?;
+            loss = agent.sft_step(&batch)?;
             if let Some(b) = &bar {
                 b.set_position(i as u64 + 1);
                 if i % 50 == 0 {
@@ -438,13 +482,9 @@ impl Trainer {
         if let Some(b) = bar {
             b.finish_and_clear();
         }
-        self.agent.sync_base_target()?;
-        let out = evaluate(
-            &mut self.agent,
-            &mut self.eval_env,
-            self.cfg.eval.trials,
-            true,
-        )?;
+        agent.sync_base_target()?;
+        let out = evaluate(&mut *agent, &mut self.eval_env, self.cfg.eval.trials, true)?;
+        drop(agent);
         let successes = out.successes;
         let rec = EvalRecord {
             online_steps: 0,
@@ -473,8 +513,11 @@ impl Trainer {
         Ok(())
     }
 
+    /// Writes a checkpoint; while the update thread runs it is handed the
+    /// state and writes it with the agent between rounds.
     fn checkpoint(&mut self) -> Result<(), LearnerError> {
-        self.state.buffer_episodes = self.buffer.episodes().len();
+        let episodes = self.buffer().episodes().len();
+        self.state.buffer_episodes = episodes;
         self.state.open_steps = self
             .open
             .iter()
@@ -483,31 +526,74 @@ impl Trainer {
             .collect();
         let mut state = self.state.clone();
         state.wall_s = self.wall();
-        checkpoint::save(&self.out.join("checkpoint"), &self.agent, &state, &self.cfg)
+        if let Some(u) = &self.updater {
+            *lock(&u.shared.pending) = Some(state);
+            return Ok(());
+        }
+        checkpoint::save(
+            &self.out.join("checkpoint"),
+            &self.agent(),
+            &state,
+            &self.cfg,
+        )
     }
 
-    /// Runs update rounds on the whole buffer.
+    /// Runs update rounds on the whole buffer (the synchronous schedules).
     fn update_rounds(&mut self, rounds: usize) -> Result<(), LearnerError> {
-        let spec = self.cfg.agent.chunk_spec();
-        let cameras = self.agent.layout().cameras.clone();
-        let demo_fraction = self.cfg.agent.demo_fraction;
-        let base_from = if self.cfg.agent.base_successful_only {
-            SampleFrom::SuccessfulOnly
-        } else {
-            SampleFrom::All
-        };
-        let buffer = &self.buffer;
+        let sampling = Sampling::new(&self.cfg, self.agent().layout().cameras.clone());
         for _ in 0..rounds {
-            let info = self.agent.update(|rng, n, purpose| {
-                let from = match purpose {
-                    BatchPurpose::Critic => SampleFrom::All,
-                    BatchPurpose::Base => base_from,
-                };
-                sample_batch(buffer, &spec, from, demo_fraction, &cameras, rng, n)
-            })?;
+            let info = sampling.round(&mut lock(&self.agent), &self.buffer)?;
             self.last_update = Some(info);
         }
         Ok(())
+    }
+
+    /// Under the asynchronous schedule: publishes the agent's weights and
+    /// starts the update thread (once the run is online).
+    fn start_updater(&mut self) -> Result<(), LearnerError> {
+        let Schedule::Async { every } = self.cfg.online.schedule else {
+            return Ok(());
+        };
+        if self.updater.is_some() || self.state.phase != Phase::Online {
+            return Ok(());
+        }
+        let plan = Plan {
+            sampling: Sampling::new(&self.cfg, self.agent().layout().cameras.clone()),
+            every: every as u64,
+            checkpoint_dir: self.out.join("checkpoint"),
+            config: self.cfg.clone(),
+        };
+        let seed = mix(self.cfg.seed, STREAM_ACTING, self.state.online_steps);
+        self.updater = Some(Updater::start(
+            self.agent.clone(),
+            self.buffer.clone(),
+            self.state.online_steps,
+            seed,
+            plan,
+        )?);
+        Ok(())
+    }
+
+    /// Stops the update thread (after its round in progress) and writes a
+    /// checkpoint of where the run stands.
+    fn stop_updater(&mut self) -> Result<(), LearnerError> {
+        let Some(mut u) = self.updater.take() else {
+            return Ok(());
+        };
+        let stopped = u.stop();
+        if let Some(info) = lock(&u.shared.last_update).take() {
+            self.last_update = Some(info);
+        }
+        stopped?;
+        self.checkpoint()
+    }
+
+    /// The update thread's error, if it stopped on one.
+    fn check_updater(&mut self) -> Result<(), LearnerError> {
+        match self.updater.as_mut() {
+            Some(u) => u.check(),
+            None => Ok(()),
+        }
     }
 
     /// Runs (or continues) the whole training; returns the summary.
@@ -531,6 +617,7 @@ impl Trainer {
         if self.state.phase == Phase::Sft {
             self.sft()?;
         }
+        self.start_updater()?;
         if let Some(bar) = &self.bar {
             bar.set_prefix("online");
             bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
@@ -541,7 +628,9 @@ impl Trainer {
     /// Ends the run once the online budget is spent (with a last
     /// evaluation and checkpoint); true when the run is done.
     pub fn done_or_finish(&mut self) -> Result<bool, LearnerError> {
+        self.check_updater()?;
         if self.state.phase == Phase::Online && self.state.online_steps >= self.cfg.online.steps {
+            self.stop_updater()?;
             self.evaluate_now()?;
             self.state.phase = Phase::Done;
             self.checkpoint()?;
@@ -551,6 +640,7 @@ impl Trainer {
 
     /// Clears the progress bar, draws the curves, and sums the run up.
     pub fn finish(&mut self) -> Result<TrainSummary, LearnerError> {
+        self.stop_updater()?;
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }
@@ -564,7 +654,7 @@ impl Trainer {
 
     /// The store id of `actor`'s episode number `episode`, once stored.
     pub fn stored_episode(&self, actor: &str, episode: u64) -> Option<u64> {
-        self.buffer.episodes().iter().rev().find_map(|e| {
+        self.buffer().episodes().iter().rev().find_map(|e| {
             e.meta
                 .actor
                 .as_ref()
@@ -601,7 +691,11 @@ impl Trainer {
             }
             _ => {}
         }
-        m.updates = self.agent.updates();
+        if let Some(u) = &self.updater {
+            self.last_update = lock(&u.shared.last_update).clone();
+        }
+        m.updates = self.updates();
+        m.acting_version = self.acting_version();
         m.update = self.last_update.clone();
         m.wall_s = self.wall();
         self.metrics.write(&m).map_err(|e| LearnerError::Io {
@@ -637,7 +731,19 @@ impl Trainer {
             return Ok(false);
         }
         let trials = self.cfg.eval.trials;
-        let out = evaluate(&mut self.agent, &mut self.eval_env, trials, false)?;
+        if self.updater.is_some() && self.eval_policy.is_none() {
+            let seed = mix(self.cfg.seed, STREAM_EVAL, self.state.online_steps);
+            let p = self.agent().acting_copy(seed)?;
+            self.eval_policy = Some(p);
+        }
+        let out = match (&self.updater, self.eval_policy.as_mut()) {
+            // Asynchronous: the published weights as they are now.
+            (Some(u), Some(p)) => {
+                p.copy_from(&lock(&u.shared.policy))?;
+                evaluate(p, &mut self.eval_env, trials, false)?
+            }
+            _ => evaluate(&mut *lock(&self.agent), &mut self.eval_env, trials, false)?,
+        };
         let successes = out.successes;
         self.say(format!(
             "eval at {} online steps ({:.1} robot minutes): {successes}/{trials}",
@@ -816,8 +922,12 @@ impl Trainer {
             LearnerError::Link(format!("actor {actor} sent a step outside an episode"))
         })?;
         if ep.id.is_none() {
-            let id = self.buffer.reserve_id();
-            ep.writer = self.buffer.begin(ep.meta(actor, id))?;
+            let mut buffer = self
+                .buffer
+                .write()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let id = buffer.reserve_id();
+            ep.writer = buffer.begin(ep.meta(actor, id))?;
             ep.id = Some(id);
         }
         if let Some(w) = ep.writer.as_mut() {
@@ -825,10 +935,19 @@ impl Trainer {
         }
         ep.steps.push(step);
         self.state.online_steps += 1;
-        if let Schedule::PerStep { every } = self.cfg.online.schedule {
-            if self.state.online_steps.is_multiple_of(every as u64) {
+        match (&mut self.updater, &self.cfg.online.schedule) {
+            (Some(u), _) => {
+                u.shared
+                    .online_steps
+                    .store(self.state.online_steps, std::sync::atomic::Ordering::SeqCst);
+                u.check()?;
+            }
+            (None, Schedule::PerStep { every })
+                if self.state.online_steps.is_multiple_of(*every as u64) =>
+            {
                 self.update_rounds(1)?;
             }
+            _ => {}
         }
         Ok(())
     }
@@ -876,11 +995,12 @@ impl Trainer {
             edited_share_acting: s.edited as f64 / s.decisions.max(1) as f64,
             q_acting: s.q_sum / s.decisions.max(1) as f64,
             updates: 0,
+            acting_version: 0,
             update: None,
             wall_s: 0.0,
         };
         // The writer made it durable (a buffer without a store has none).
-        self.buffer.insert_written(episode)?;
+        self.buffer_mut().insert_written(episode)?;
         self.state.online_episodes += 1;
         self.after_episode(metrics)?;
         Ok(id)
@@ -915,7 +1035,10 @@ impl Link for Trainer {
     }
 
     fn decide(&mut self, obs: &Observation) -> Result<Decision, LearnerError> {
-        Ok(self.agent.act(obs)?)
+        match &self.updater {
+            Some(u) => Ok(lock(&u.shared.policy).act(obs)?),
+            None => Ok(self.agent().act(obs)?),
+        }
     }
 
     fn record(&mut self, step: StepRecord) -> Result<(), LearnerError> {

@@ -89,7 +89,7 @@ fn a_checkpoint_round_trip_is_bit_exact() {
     assert!(state.wall_s > 0.0);
     state.wall_s = t.state().wall_s; // the live state counts wall time separately
     assert_eq!(&state, t.state());
-    let (a, b) = (vars(t.agent()), vars(&fresh));
+    let (a, b) = (vars(&t.agent()), vars(&fresh));
     assert_eq!(a.len(), b.len());
     for (k, v) in &a {
         assert!(v.equal(&b[k]), "{k} differs after the round trip");
@@ -174,4 +174,54 @@ fn sft_on_an_easy_task_measurably_improves_the_policy() {
         after.mean_progress
     );
     assert!(after.successes >= before.successes);
+}
+
+#[test]
+fn the_asynchronous_schedule_updates_beside_acting_within_its_budget() {
+    let _torch = torch_lock();
+    let mut cfg = tiny();
+    cfg.online.steps = 240;
+    cfg.eval.every = 120;
+    cfg.online.schedule = Schedule::Async { every: 8 };
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(cfg.clone(), dir.path(), false, false).unwrap();
+    let summary = t.run(Limits::default()).unwrap();
+    assert!(summary.online_steps >= 240);
+    let updates = t.updates();
+    // Rate-capped: never more than one round per 8 recorded steps.
+    assert!(updates >= 1, "the update thread ran no round");
+    assert!(
+        updates <= summary.online_steps / 8,
+        "{updates} rounds for {} steps",
+        summary.online_steps
+    );
+    let lines = read_lines(&dir.path().join("metrics.jsonl")).unwrap();
+    let get = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap();
+    for w in lines.windows(2) {
+        assert!(get(&w[0], "updates") <= get(&w[1], "updates"));
+    }
+    // Acting used published weights, never newer than the agent's.
+    assert!(lines
+        .iter()
+        .all(|l| get(l, "acting_version") <= get(l, "updates")));
+    assert!(lines.iter().any(|l| get(l, "acting_version") > 0));
+    // The last checkpoint holds the agent as it ended.
+    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    let mut fresh = ExpoFt::new(cfg.agent.clone(), layout, 99, tch::Device::Cpu).unwrap();
+    let state = checkpoint::load(&dir.path().join("checkpoint"), &mut fresh).unwrap();
+    assert_eq!(fresh.updates(), updates);
+    assert_eq!(state.online_steps, summary.online_steps);
+    drop(t);
+    // A paused asynchronous run resumes from its checkpoint.
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(cfg.clone(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(4) }).unwrap();
+    let (steps, rounds) = (t.state().online_steps, t.updates());
+    drop(t);
+    let mut t = Trainer::open(cfg, dir.path(), true, false).unwrap();
+    assert_eq!(t.state().online_steps, steps);
+    assert_eq!(t.updates(), rounds);
+    let summary = t.run(Limits::default()).unwrap();
+    assert!(summary.online_steps >= 240 && t.updates() >= rounds);
 }

@@ -783,7 +783,7 @@ fn handle(
         return Ok(ServerMessage::Stats {
             online_steps: s.online_steps,
             online_episodes: s.online_episodes,
-            updates: trainer.agent().updates(),
+            updates: trainer.updates(),
             actors: stats.values().cloned().collect(),
         });
     }

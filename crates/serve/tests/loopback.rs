@@ -695,3 +695,43 @@ fn a_write_error_is_reported_and_earlier_episodes_stay_intact() {
     );
     drop(ws);
 }
+
+#[test]
+fn two_actors_train_with_the_asynchronous_schedule() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny(150);
+    cfg.online.schedule = expo_learner::Schedule::Async { every: 10 };
+    let s = start(&cfg, dir.path(), |_| {});
+    let addr = s.addr;
+    let (c1, c2) = (cfg.clone(), cfg.clone());
+    let a = std::thread::spawn(move || run_actor(addr, &c1, "left", 1));
+    let b = std::thread::spawn(move || run_actor(addr, &c2, "right", 2));
+    let (na, _) = a.join().unwrap();
+    let (nb, _) = b.join().unwrap();
+    s.thread.join().unwrap().unwrap();
+    assert!(na >= 1 && nb >= 1, "{na}, {nb}");
+    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let (episodes, incomplete) = store.load_complete().unwrap();
+    assert!(incomplete.is_empty());
+    let stored: u64 = episodes
+        .iter()
+        .filter(|e| e.meta.actor.is_some())
+        .map(|e| e.len() as u64)
+        .sum();
+    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["trainer"]["online_steps"].as_u64().unwrap(), stored);
+    // Rounds ran on their own thread, within the budget of one per 10 steps.
+    let updates = state["agent"]["updates"].as_u64().unwrap();
+    assert!(
+        updates >= 1 && updates <= stored / 10,
+        "{updates} rounds, {stored} steps"
+    );
+    let metrics = expo_learner::metrics::read_lines(&dir.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.len() as u64, na + nb);
+    assert!(metrics
+        .iter()
+        .all(|m| m["acting_version"].as_u64() <= m["updates"].as_u64()));
+}

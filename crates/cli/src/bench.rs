@@ -17,6 +17,10 @@ pub enum Target {
     /// The network path on loopback: decision latency over both routes,
     /// step ingestion, dead-peer detection, resume time.
     Serve,
+    /// One actor over /actor, the synchronous per-step schedule against the
+    /// asynchronous one (default nets, one round per 40 steps): the actor's
+    /// wall time and decision latency, and the rounds done.
+    Schedules,
 }
 
 #[derive(Args)]
@@ -26,6 +30,9 @@ pub struct BenchArgs {
     /// Env steps per measurement.
     #[arg(long, default_value_t = 3000)]
     pub steps: usize,
+    /// Online steps per schedule (`bench schedules`).
+    #[arg(long, default_value_t = 800)]
+    pub online_steps: u64,
     /// Camera image side for the rendering run.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
@@ -36,6 +43,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         Target::Sim => bench_sim(args),
         Target::Learner => bench_learner(args),
         Target::Serve => crate::bench_serve::bench_serve(),
+        Target::Schedules => crate::bench_serve::bench_schedules(args.online_steps),
     }
 }
 

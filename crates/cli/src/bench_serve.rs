@@ -5,8 +5,11 @@ use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use expo_algos::expo_ft::Decision;
+use expo_core::Observation;
 use expo_core::{Action, Env, Source, StepRecord};
-use expo_learner::actor::Link;
+use expo_learner::actor::{EpisodeEnd, EpisodeTicket, Link, SimActor};
+use expo_learner::LearnerError;
 use expo_learner::{Schedule, TrainConfig, Trainer};
 use expo_serve::{fingerprint, ActorOptions, OpenpiClient, RemoteLink, ServeOptions, Server};
 use expo_sim::CubePick;
@@ -18,7 +21,7 @@ fn quantiles(mut v: Vec<f64>) -> (f64, f64) {
 }
 
 pub fn bench_serve() -> Result<()> {
-    let dir = tempfile_dir()?;
+    let dir = tempfile_dir("serve")?;
     let mut cfg = TrainConfig::default();
     cfg.demos.episodes = 1;
     cfg.sft.steps = 1;
@@ -141,8 +144,107 @@ pub fn bench_serve() -> Result<()> {
     Ok(())
 }
 
-fn tempfile_dir() -> Result<std::path::PathBuf> {
-    let dir = std::env::temp_dir().join(format!("expo-ft-bench-serve-{}", std::process::id()));
+/// A link that times every decision.
+struct Timed<'a> {
+    inner: &'a mut RemoteLink,
+    decisions_ms: Vec<f64>,
+}
+
+impl Link for Timed<'_> {
+    fn begin_episode(
+        &mut self,
+        seed_of: &dyn Fn(u64) -> u64,
+    ) -> Result<EpisodeTicket, LearnerError> {
+        self.inner.begin_episode(seed_of)
+    }
+    fn decide(&mut self, obs: &Observation) -> Result<Decision, LearnerError> {
+        let t = Instant::now();
+        let d = self.inner.decide(obs);
+        self.decisions_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        d
+    }
+    fn record(&mut self, step: StepRecord) -> Result<(), LearnerError> {
+        self.inner.record(step)
+    }
+    fn end_episode(&mut self, end: EpisodeEnd) -> Result<(), LearnerError> {
+        self.inner.end_episode(end)
+    }
+}
+
+/// `expo-ft bench schedules`: one simulated actor over /actor for
+/// `online_steps` steps, under the synchronous per-step schedule and under
+/// the asynchronous one, both at one round per 40 steps.
+pub fn bench_schedules(online_steps: u64) -> Result<()> {
+    let every = 40;
+    println!(
+        "one actor over /actor, default nets, two 64x64 cameras, {online_steps} online steps, \
+         one round per {every} steps at most, {} libtorch threads",
+        tch::get_num_threads()
+    );
+    for (name, schedule) in [
+        ("sync per-step", Schedule::PerStep { every }),
+        ("async", Schedule::Async { every }),
+    ] {
+        let dir = tempfile_dir(name)?;
+        let mut cfg = TrainConfig::default();
+        cfg.demos.episodes = 2;
+        cfg.sft.steps = 20;
+        cfg.online.steps = online_steps;
+        cfg.online.schedule = schedule;
+        cfg.eval.trials = 1;
+        cfg.eval.every = u64::MAX / 2;
+        let trainer = Trainer::open(cfg.clone(), &dir, false, false)?;
+        let server = Server::bind(trainer, ServeOptions::loopback(0))?;
+        let url = format!("ws://{}", server.handle()?.addr);
+        let thread = std::thread::spawn(move || server.run());
+        let mut link = RemoteLink::connect(
+            ActorOptions::new(&url, "bench", &fingerprint(&cfg), cfg.agent.replan),
+            0,
+        )?;
+        let mut actor = SimActor::new(CubePick::new(cfg.task.clone())?, cfg.human.clone(), 1);
+        let mut timed = Timed {
+            inner: &mut link,
+            decisions_ms: Vec::new(),
+        };
+        let t = Instant::now();
+        loop {
+            match actor.run_episode(&mut timed) {
+                Ok(()) => {}
+                Err(_) if timed.inner.finished() => break,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let wall = t.elapsed().as_secs_f64();
+        let mut ms = std::mem::take(&mut timed.decisions_ms);
+        drop(link);
+        thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("server thread panicked"))??;
+        let ckpt = expo_learner::checkpoint::locate(&dir.join("checkpoint"))
+            .context("the run left no checkpoint")?;
+        let state: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ckpt.join("state.json"))?)?;
+        let rounds = state["agent"]["updates"].as_u64().unwrap_or(0);
+        let _ = std::fs::remove_dir_all(&dir);
+        ms.sort_by(|a, b| a.total_cmp(b));
+        let q = |f: f64| ms[((ms.len() - 1) as f64 * f) as usize];
+        println!(
+            "  {name:<14} actor wall {wall:>6.1} s ({:>5.1} steps/s), {rounds:>3} rounds; \
+             decision median {:>6.1} ms, p99 {:>7.1} ms, max {:>7.1} ms ({} decisions)",
+            online_steps as f64 / wall,
+            q(0.5),
+            q(0.99),
+            q(1.0),
+            ms.len()
+        );
+    }
+    Ok(())
+}
+
+fn tempfile_dir(tag: &str) -> Result<std::path::PathBuf> {
+    let tag: String = tag.chars().filter(char::is_ascii_alphanumeric).collect();
+    let dir =
+        std::env::temp_dir().join(format!("expo-ft-bench-serve-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
     Ok(dir)

@@ -4,6 +4,7 @@
 //! run directory:
 //!
 //! ```text
+//! <run>/LOCK             held by the one trainer using the directory
 //! <run>/config.toml      the config this run uses
 //! <run>/replay/          the episode store (demos + online episodes)
 //! <run>/checkpoint/      networks, optimisers, counters (see checkpoint.rs)
@@ -251,6 +252,9 @@ pub struct Trainer {
     /// Limits of this process's `run`.
     limits: Limits,
     episodes_here: u64,
+    /// `<run>/LOCK`, held while this trainer lives: one writer per run
+    /// directory (the kernel releases it if the process dies).
+    _run_lock: std::fs::File,
 }
 
 impl Trainer {
@@ -280,6 +284,7 @@ impl Trainer {
             what: format!("create {}", out.display()),
             source: e,
         })?;
+        let run_lock = lock_run_dir(out)?;
         std::fs::write(out.join("config.toml"), cfg.to_toml()?).map_err(|e| LearnerError::Io {
             what: format!("write {}/config.toml", out.display()),
             source: e,
@@ -358,6 +363,7 @@ impl Trainer {
             open,
             limits: Limits::default(),
             episodes_here: 0,
+            _run_lock: run_lock,
         })
     }
 
@@ -783,6 +789,33 @@ impl Trainer {
 
     fn write_curves(&self) -> Result<(), LearnerError> {
         write_curves(&self.out)
+    }
+}
+
+/// Takes `<run>/LOCK` (an advisory lock): two trainers writing one replay
+/// and one checkpoint would interleave their files.
+fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
+    let path = out.join("LOCK");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| LearnerError::Io {
+            what: format!("open {}", path.display()),
+            source: e,
+        })?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(LearnerError::Config(format!(
+            "{} is in use by another expo-ft process (train or serve); stop it first, or \
+             choose another --out",
+            out.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(LearnerError::Io {
+            what: format!("lock {}", path.display()),
+            source: e,
+        }),
     }
 }
 

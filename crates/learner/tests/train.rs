@@ -225,3 +225,16 @@ fn the_asynchronous_schedule_updates_beside_acting_within_its_budget() {
     let summary = t.run(Limits::default()).unwrap();
     assert!(summary.online_steps >= 240 && t.updates() >= rounds);
 }
+
+#[test]
+fn a_run_directory_has_one_trainer_at_a_time() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let first = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    let err = Trainer::open(tiny(), dir.path(), true, false)
+        .err()
+        .expect("a second trainer on the same run directory");
+    assert!(err.to_string().contains("in use by another"), "{err}");
+    drop(first);
+    Trainer::open(tiny(), dir.path(), true, false).unwrap();
+}

@@ -263,7 +263,7 @@ fn connection(
                 .headers()
                 .get("authorization")
                 .and_then(|v| v.to_str().ok());
-            if got != Some(want.as_str()) {
+            if !same_secret(got.unwrap_or("").as_bytes(), want.as_bytes()) {
                 let mut r = ErrorResponse::new(Some(
                     "missing or wrong API key: send `Authorization: Api-Key <key>`".into(),
                 ));
@@ -478,6 +478,16 @@ fn actor_route(
             Err(e)
         }
     }
+}
+
+/// Compares a presented secret with the expected one in time that does
+/// not depend on where they differ.
+fn same_secret(got: &[u8], want: &[u8]) -> bool {
+    let mut diff = got.len() ^ want.len();
+    for (i, w) in want.iter().enumerate() {
+        diff |= usize::from(got.get(i).copied().unwrap_or(!w) ^ w);
+    }
+    diff == 0
 }
 
 /// The actor's name from a valid first message, or why it is refused:
@@ -946,4 +956,20 @@ fn check_steps(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::same_secret;
+
+    #[test]
+    fn secrets_match_only_when_equal() {
+        assert!(same_secret(b"Api-Key s3cret", b"Api-Key s3cret"));
+        assert!(!same_secret(b"Api-Key s3cre", b"Api-Key s3cret"));
+        assert!(!same_secret(b"Api-Key s3cretX", b"Api-Key s3cret"));
+        assert!(!same_secret(b"Api-Key s3creT", b"Api-Key s3cret"));
+        assert!(!same_secret(b"", b"Api-Key s3cret"));
+        // A byte that equals the complement of the expected one is no match.
+        assert!(!same_secret(&[!b'A'], b"AB"));
+    }
 }

@@ -312,7 +312,7 @@ fn connection(
 }
 
 /// Waits for a learner reply while keeping the connection alive: the
-/// reply channel is watched in slices of a few milliseconds, the socket
+/// reply channel is watched in slices of [`REPLY_SLICE`], the socket
 /// between them with a 1 ms read, so a ready reply goes out at once.
 fn await_reply<T>(conn: &mut Conn, rx: &Receiver<T>, stop: &AtomicBool) -> Result<T, ConnError> {
     conn.set_poll(Duration::from_millis(1))?;
@@ -327,7 +327,7 @@ fn await_reply_polled<T>(
     stop: &AtomicBool,
 ) -> Result<T, ConnError> {
     loop {
-        match rx.recv_timeout(Duration::from_millis(5)) {
+        match rx.recv_timeout(REPLY_SLICE) {
             Ok(v) => return Ok(v),
             Err(RecvTimeoutError::Disconnected) => {
                 return Err(ConnError::Other("the learner stopped".into()))
@@ -346,6 +346,12 @@ fn await_reply_polled<T>(
         }
     }
 }
+
+/// How long a connection thread waits on the learner's reply before it
+/// looks at its socket (keepalives). A ready reply is taken at once; the
+/// slice only sets how often the thread wakes meanwhile, and each wake-up
+/// on a 2-core machine can stall libtorch's worker threads.
+const REPLY_SLICE: Duration = Duration::from_millis(50);
 
 /// The openpi route: metadata on connect, then observation -> actions.
 fn inference(

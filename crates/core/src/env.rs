@@ -25,6 +25,9 @@ pub enum EnvError {
     NotReset,
     #[error("env backend failed: {0}")]
     Backend(String),
+    /// The safety layer refused the action (or the e-stop is engaged).
+    #[error("unsafe action refused: {0}")]
+    Unsafe(String),
 }
 
 /// A seeded, steppable environment. The control loop never knows whether it

@@ -135,8 +135,8 @@ impl Env for Recorder {
     fn step(&mut self, action: &Action) -> Result<Transition, EnvError> {
         let a = action.as_slice();
         self.got.push(a.to_vec());
-        for k in 0..3 {
-            self.pos[k] += a[k] * 0.015;
+        for (p, v) in self.pos.iter_mut().zip(a) {
+            *p += v * 0.015;
         }
         Ok(Transition {
             observation: self.obs(),
@@ -190,8 +190,8 @@ proptest! {
         }
         let p = env.inner().pos;
         let w = c.workspace.as_ref().unwrap();
-        for k in 0..3 {
-            prop_assert!(w.low[k] - EPS <= p[k] && p[k] <= w.high[k] + EPS);
+        for ((l, h), p) in w.low.iter().zip(&w.high).zip(p) {
+            prop_assert!(l - EPS <= p && p <= h + EPS);
         }
     }
 }

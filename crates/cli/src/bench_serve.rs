@@ -169,6 +169,9 @@ impl Link for Timed<'_> {
     fn end_episode(&mut self, end: EpisodeEnd) -> Result<(), LearnerError> {
         self.inner.end_episode(end)
     }
+    fn discard_episode(&mut self) -> Result<(), LearnerError> {
+        self.inner.discard_episode()
+    }
 }
 
 /// `expo-ft bench schedules`: one simulated actor over /actor for
@@ -201,7 +204,7 @@ pub fn bench_schedules(online_steps: u64) -> Result<()> {
             ActorOptions::new(&url, "bench", &fingerprint(&cfg), cfg.agent.replan),
             0,
         )?;
-        let mut actor = SimActor::new(CubePick::new(cfg.task.clone())?, cfg.human.clone(), 1);
+        let mut actor = SimActor::sim(CubePick::new(cfg.task.clone())?, cfg.human.clone(), 1)?;
         let mut timed = Timed {
             inner: &mut link,
             decisions_ms: Vec::new(),
@@ -209,7 +212,7 @@ pub fn bench_schedules(online_steps: u64) -> Result<()> {
         let t = Instant::now();
         loop {
             match actor.run_episode(&mut timed) {
-                Ok(()) => {}
+                Ok(_) => {}
                 Err(_) if timed.inner.finished() => break,
                 Err(e) => return Err(e.into()),
             }

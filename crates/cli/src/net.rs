@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use expo_learner::actor::SimActor;
+use expo_learner::actor::{build_device, DeviceKind, EpisodeOutcome, SimActor};
 use expo_learner::{TrainConfig, Trainer};
 use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeOptions, Server};
 use expo_sim::CubePick;
@@ -103,6 +103,38 @@ pub struct ActArgs {
     pub episodes: Option<u64>,
     #[arg(long, env = "EXPO_FT_API_KEY")]
     pub api_key: Option<String>,
+    /// Who intervenes (overrides `[actor.device] kind`): the scripted
+    /// `expert`, the `keyboard` in this terminal, a `spacemouse`, a
+    /// `gamepad`, or `none`.
+    #[arg(long, value_enum)]
+    pub device: Option<DeviceArg>,
+    /// The device node (`/dev/hidrawN`, `/dev/input/jsN`).
+    #[arg(long)]
+    pub device_path: Option<PathBuf>,
+    /// Replay a recorded device stream instead of reading the device.
+    #[arg(long)]
+    pub device_replay: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum DeviceArg {
+    Expert,
+    Keyboard,
+    Spacemouse,
+    Gamepad,
+    None,
+}
+
+impl From<DeviceArg> for DeviceKind {
+    fn from(d: DeviceArg) -> Self {
+        match d {
+            DeviceArg::Expert => DeviceKind::Expert,
+            DeviceArg::Keyboard => DeviceKind::Keyboard,
+            DeviceArg::Spacemouse => DeviceKind::Spacemouse,
+            DeviceArg::Gamepad => DeviceKind::Gamepad,
+            DeviceArg::None => DeviceKind::None,
+        }
+    }
 }
 
 pub fn act(args: &ActArgs) -> Result<()> {
@@ -117,11 +149,34 @@ pub fn act(args: &ActArgs) -> Result<()> {
     let mut link = RemoteLink::connect(opts, args.first_episode)
         .with_context(|| format!("connecting to {}", args.server))?;
     let env = CubePick::new(cfg.task.clone())?;
-    let mut actor = SimActor::new(env, cfg.human.clone(), args.seed);
+    let mut device_cfg = cfg.actor.device.clone();
+    if let Some(d) = args.device {
+        device_cfg.kind = d.into();
+    }
+    if let Some(p) = &args.device_path {
+        device_cfg.path = Some(p.clone());
+    }
+    if let Some(p) = &args.device_replay {
+        device_cfg.replay = Some(p.clone());
+    }
+    let device = build_device(&device_cfg, &cfg.human, args.seed).context("the device")?;
+    eprintln!(
+        "actor {}: interventions from the {}",
+        args.actor,
+        device.name()
+    );
+    let mut actor = SimActor::new(env, &cfg.actor, device, args.seed)?;
     let mut done = 0u64;
     while args.episodes.is_none_or(|n| done < n) {
         match actor.run_episode(&mut link) {
-            Ok(()) => done += 1,
+            Ok(EpisodeOutcome::EStopped) => {
+                eprintln!(
+                    "actor {}: e-stop: halted, episode stored as cut short",
+                    args.actor
+                );
+                break;
+            }
+            Ok(_) => done += 1,
             Err(_) if link.finished() => break,
             Err(e) => return Err(e).context("acting"),
         }

@@ -62,12 +62,14 @@ pub struct World<'a> {
 }
 
 /// An intervention device, polled once per control tick.
-pub trait Device {
+pub trait Device: Send {
     /// A short name for logs (`spacemouse`, `gamepad`, `keyboard`, `expert`).
     fn name(&self) -> &str;
     /// Called when an episode starts: `index` is the actor's episode number,
     /// `online_steps` the run's online steps so far.
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) {}
+    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
+        Ok(())
+    }
     /// Everything the device said since the last tick; never blocks for
     /// more than a millisecond or so.
     fn tick(&mut self, world: &World<'_>) -> Result<DeviceInput, HilError>;
@@ -325,6 +327,12 @@ pub struct ActionMap {
     /// Per dimension; missing entries are 1.
     #[serde(default)]
     pub scale: Vec<f32>,
+}
+
+impl Default for ActionMap {
+    fn default() -> Self {
+        Self::cube_pick()
+    }
 }
 
 impl ActionMap {

@@ -105,8 +105,9 @@ impl<S: Source> Device for Gamepad<S> {
         "gamepad"
     }
 
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) {
+    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
         self.mapping.reset();
+        Ok(())
     }
 
     fn tick(&mut self, _world: &World<'_>) -> Result<DeviceInput, HilError> {

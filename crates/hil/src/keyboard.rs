@@ -132,9 +132,10 @@ impl<S: Source> Device for Keyboard<S> {
         "keyboard"
     }
 
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) {
+    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
         self.mapping.reset();
         self.held = [(0.0, 0); 6];
+        Ok(())
     }
 
     fn tick(&mut self, _world: &World<'_>) -> Result<DeviceInput, HilError> {

@@ -265,6 +265,14 @@ impl<E: Env> Env for SafeEnv<E> {
     }
 
     fn step(&mut self, action: &Action) -> Result<Transition, EnvError> {
+        self.step_safe(action).map(|(_, t)| t)
+    }
+}
+
+impl<E: Env> SafeEnv<E> {
+    /// Steps with the clamped action; returns it with the transition (what
+    /// was executed is what gets recorded).
+    pub fn step_safe(&mut self, action: &Action) -> Result<(Action, Transition), EnvError> {
         if self.halted {
             return Err(EnvError::Unsafe(
                 "the e-stop is engaged: no action reaches the env until the next reset".into(),
@@ -276,6 +284,6 @@ impl<E: Env> Env for SafeEnv<E> {
             .map_err(|e| EnvError::Unsafe(e.to_string()))?;
         let t = self.env.step(&safe)?;
         self.proprio = t.observation.proprio.clone();
-        Ok(t)
+        Ok((safe, t))
     }
 }

@@ -13,7 +13,7 @@ use crate::HilError;
 /// Everything a device sent since the last call, one entry per `read()`
 /// (for HID one report per read; for the joystick API a multiple of its
 /// 8-byte events; for a terminal, bytes).
-pub trait Source {
+pub trait Source: Send {
     fn drain(&mut self) -> Result<Vec<Vec<u8>>, HilError>;
 }
 

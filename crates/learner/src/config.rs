@@ -7,6 +7,7 @@ use expo_algos::expo_ft::ExpoFtConfig;
 use expo_sim::{CubePickConfig, HumanConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::actor::ActorConfig;
 use crate::LearnerError;
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -21,6 +22,8 @@ pub struct TrainConfig {
     pub eval: EvalConfig,
     pub human: HumanConfig,
     pub agent: ExpoFtConfig,
+    /// The actor: intervention device, hand-back, safety clamps.
+    pub actor: ActorConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -37,4 +37,6 @@ pub enum LearnerError {
     Store(#[from] expo_replay::StoreError),
     #[error(transparent)]
     Buffer(#[from] expo_replay::BufferError),
+    #[error(transparent)]
+    Hil(#[from] expo_hil::HilError),
 }

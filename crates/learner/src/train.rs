@@ -32,7 +32,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
-use crate::actor::{ActingStats, EpisodeEnd, EpisodeTicket, Link, SimActor};
+use crate::actor::{
+    build_device, ActingStats, EpisodeEnd, EpisodeOutcome, EpisodeTicket, Link, SimActor,
+};
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
@@ -80,6 +82,9 @@ pub struct TrainerState {
     /// `online_steps` when the checkpoint was written.
     #[serde(default)]
     pub open_steps: BTreeMap<String, u64>,
+    /// Online episodes a person discarded (not in the replay).
+    #[serde(default)]
+    pub discarded_episodes: u64,
 }
 
 /// What `train` reports at the end.
@@ -108,6 +113,15 @@ pub struct EpisodeMetrics {
     pub length: usize,
     pub intervention_rate: f32,
     pub watched: bool,
+    /// Actions the safety clamps changed.
+    #[serde(default)]
+    pub clamps: u64,
+    /// The e-stop ended it (stored as cut short).
+    #[serde(default)]
+    pub estop: bool,
+    /// A person's success/failure label ended it.
+    #[serde(default)]
+    pub labelled: bool,
     /// Share of this episode's decisions whose winner was an edited chunk.
     pub edited_share_acting: f64,
     pub q_acting: f64,
@@ -227,8 +241,9 @@ pub fn evaluate(
 pub struct Trainer {
     cfg: TrainConfig,
     out: PathBuf,
-    /// The in-process actor, absent while an episode runs (it borrows the
-    /// trainer as its link).
+    /// The in-process actor, built by the first `run` (a server never
+    /// needs one) and absent while an episode runs (it borrows the trainer
+    /// as its link).
     actor: Option<SimActor>,
     eval_env: CubePick,
     /// Locked by the update thread for one round at a time under the
@@ -311,6 +326,7 @@ impl Trainer {
                 wall_s: 0.0,
                 buffer_episodes: 0,
                 open_steps: BTreeMap::new(),
+                discarded_episodes: 0,
             },
         };
         if resume && buffer.episodes().len() > state.buffer_episodes && state.phase != Phase::Sft {
@@ -344,11 +360,10 @@ impl Trainer {
             );
             bar
         });
-        let actor = SimActor::new(env, cfg.human.clone(), cfg.seed);
         Ok(Self {
             cfg,
             out: out.to_path_buf(),
-            actor: Some(actor),
+            actor: None,
             eval_env,
             agent: Arc::new(Mutex::new(agent)),
             buffer: Arc::new(RwLock::new(buffer)),
@@ -439,12 +454,7 @@ impl Trainer {
                 seed,
                 actor: None,
             };
-            let env = self
-                .actor
-                .as_mut()
-                .map(SimActor::env_mut)
-                .unwrap_or(&mut self.eval_env);
-            let episode = expert_episode(env, &mut expert, meta)?;
+            let episode = expert_episode(&mut self.eval_env, &mut expert, meta)?;
             if episode.success() {
                 self.buffer_mut().insert(episode)?;
             }
@@ -607,9 +617,14 @@ impl Trainer {
         self.prepare()?;
         self.limits = limits;
         self.episodes_here = 0;
-        let mut actor = self.actor.take().ok_or_else(|| {
-            LearnerError::Link("the trainer's actor is busy: run is not reentrant".into())
-        })?;
+        let mut actor = match self.actor.take() {
+            Some(a) => a,
+            None => {
+                let env = CubePick::new(self.cfg.task.clone())?;
+                let device = build_device(&self.cfg.actor.device, &self.cfg.human, self.cfg.seed)?;
+                SimActor::new(env, &self.cfg.actor, device, self.cfg.seed)?
+            }
+        };
         let result = self.online_loop(&mut actor);
         self.actor = Some(actor);
         result?;
@@ -674,7 +689,12 @@ impl Trainer {
             if self.done_or_finish()? {
                 break;
             }
-            actor.run_episode(self)?;
+            if actor.run_episode(self)? == EpisodeOutcome::EStopped {
+                self.say(
+                    "e-stop: the actor halted; the run stops here (resume with --resume)".into(),
+                );
+                break;
+            }
             if self
                 .limits
                 .episodes
@@ -1025,6 +1045,9 @@ impl Trainer {
             length: episode.len(),
             intervention_rate: episode.intervention_rate(),
             watched: s.watched,
+            clamps: s.clamps,
+            estop: s.estop,
+            labelled: s.labelled,
             edited_share_acting: s.edited as f64 / s.decisions.max(1) as f64,
             q_acting: s.q_sum / s.decisions.max(1) as f64,
             updates: 0,
@@ -1037,6 +1060,29 @@ impl Trainer {
         self.state.online_episodes += 1;
         self.after_episode(metrics)?;
         Ok(id)
+    }
+
+    /// Throws `actor`'s open episode away (a person discarded it): its
+    /// file is deleted and its steps no longer count as online steps.
+    pub fn discard_for(&mut self, actor: &str) -> Result<u64, LearnerError> {
+        let ep = self.open.remove(actor).ok_or_else(|| {
+            LearnerError::Link(format!("actor {actor} has no open episode to discard"))
+        })?;
+        if let Some(w) = ep.writer {
+            w.discard()?;
+        }
+        let steps = ep.steps.len() as u64;
+        self.state.online_steps = self.state.online_steps.saturating_sub(steps);
+        self.state.discarded_episodes += 1;
+        if let Some(u) = &self.updater {
+            u.shared
+                .online_steps
+                .store(self.state.online_steps, std::sync::atomic::Ordering::SeqCst);
+        }
+        self.say(format!(
+            "{actor}: episode discarded ({steps} steps thrown away)"
+        ));
+        Ok(steps)
     }
 
     /// Closes `actor`'s open episode as cut short (the actor died or began
@@ -1080,6 +1126,10 @@ impl Link for Trainer {
 
     fn end_episode(&mut self, end: EpisodeEnd) -> Result<(), LearnerError> {
         self.end_episode_for(LOCAL_ACTOR, end).map(|_| ())
+    }
+
+    fn discard_episode(&mut self) -> Result<(), LearnerError> {
+        self.discard_for(LOCAL_ACTOR).map(|_| ())
     }
 }
 

@@ -238,3 +238,40 @@ fn a_run_directory_has_one_trainer_at_a_time() {
     drop(first);
     Trainer::open(tiny(), dir.path(), true, false).unwrap();
 }
+
+#[test]
+fn a_discarded_episode_never_reaches_the_replay() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    // A keyboard recording: nothing for two ticks, then Tab (discard).
+    let rec = dir.path().join("keys.txt");
+    std::fs::write(&rec, "\n\n09\n").unwrap();
+    let mut cfg = tiny();
+    cfg.actor.device.kind = expo_learner::actor::DeviceKind::Keyboard;
+    cfg.actor.device.replay = Some(rec);
+    let run = dir.path().join("run");
+    let mut t = Trainer::open(cfg, &run, false, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    let buffer = t.buffer();
+    let online: Vec<_> = buffer
+        .episodes()
+        .iter()
+        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Online)
+        .collect();
+    assert_eq!(t.state().discarded_episodes, 1);
+    assert_eq!(
+        online.len(),
+        1,
+        "the discarded episode is not in the replay"
+    );
+    // Only the kept episode's steps count.
+    assert_eq!(t.state().online_steps, online[0].len() as u64);
+    let store = expo_replay::EpisodeStore::open(&run.join("replay")).unwrap();
+    let (stored, incomplete) = store.load_complete().unwrap();
+    assert!(
+        incomplete.is_empty(),
+        "no file of the discarded episode is left"
+    );
+    assert_eq!(stored.len(), buffer.episodes().len());
+    assert_eq!(metric_lines(&run).len(), 1);
+}

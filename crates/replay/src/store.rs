@@ -421,6 +421,19 @@ impl EpisodeWriter {
     }
 }
 
+impl EpisodeWriter {
+    /// Throws the episode away (a person discarded it): its file is deleted
+    /// and the deletion made durable, so it never reaches a replay.
+    pub fn discard(self) -> Result<(), StoreError> {
+        let EpisodeWriter {
+            path, dir, file, ..
+        } = self;
+        drop(file);
+        std::fs::remove_file(&path).map_err(io_err("delete", &path))?;
+        sync_dir(&dir)
+    }
+}
+
 fn sync_dir(dir: &Path) -> Result<(), StoreError> {
     File::open(dir)
         .and_then(|d| d.sync_all())

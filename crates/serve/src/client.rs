@@ -435,7 +435,7 @@ impl Link for RemoteLink {
                 c.durable,
                 if c.last_success {
                     Outcome::Success
-                } else if c.last_truncated {
+                } else if c.last_truncated || end.stats.estop {
                     Outcome::Truncated
                 } else {
                     Outcome::Failure
@@ -456,11 +456,42 @@ impl Link for RemoteLink {
                     edited: s.edited as u64,
                     q_sum: s.q_sum,
                     watched: s.watched,
+                    clamps: s.clamps,
+                    estop: s.estop,
+                    labelled: s.labelled,
                 },
             })
             .map_err(link_err)?;
         match reply {
             ServerMessage::EpisodeStored { .. } => {
+                self.current = None;
+                self.next_episode = number + 1;
+                Ok(())
+            }
+            other => Err(LearnerError::Link(describe(&other))),
+        }
+    }
+
+    fn discard_episode(&mut self) -> Result<(), LearnerError> {
+        self.discard()
+    }
+}
+
+impl RemoteLink {
+    fn discard(&mut self) -> Result<(), LearnerError> {
+        let number = match self.current.as_mut() {
+            Some(c) => {
+                // Unsent steps of a discarded episode never go out.
+                c.unacked.clear();
+                c.number
+            }
+            None => return Err(LearnerError::Link("no episode to discard".into())),
+        };
+        let reply = self
+            .request(&|_| ActorMessage::DiscardEpisode { episode: number })
+            .map_err(link_err)?;
+        match reply {
+            ServerMessage::Discarded { .. } => {
                 self.current = None;
                 self.next_episode = number + 1;
                 Ok(())

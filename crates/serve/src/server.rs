@@ -908,6 +908,9 @@ fn handle(
                         edited: stats.edited as usize,
                         q_sum: stats.q_sum,
                         watched: stats.watched,
+                        clamps: stats.clamps,
+                        estop: stats.estop,
+                        labelled: stats.labelled,
                     },
                 },
             )?;
@@ -916,6 +919,19 @@ fn handle(
             st.decisions += stats.decisions;
             ServerMessage::EpisodeStored { episode, id }
         }
+        ActorMessage::DiscardEpisode { episode } => match trainer.open_episode(actor) {
+            Some((Some(e), _)) if e == episode => {
+                let steps = trainer.discard_for(actor)?;
+                ServerMessage::Discarded { episode, steps }
+            }
+            _ if trainer.stored_episode(actor, episode).is_some() => ServerMessage::error(
+                ErrorCode::OutOfOrder,
+                format!("episode {episode} is stored already; it cannot be discarded"),
+                false,
+            ),
+            // Nothing held (a resend after the discard went through).
+            _ => ServerMessage::Discarded { episode, steps: 0 },
+        },
         ActorMessage::Hello { .. }
         | ActorMessage::ChunkRequest { .. }
         | ActorMessage::Ping { .. }

@@ -153,15 +153,16 @@ fn run_actor(addr: SocketAddr, cfg: &TrainConfig, name: &str, seed: u64) -> (u64
         cfg.agent.replan,
     );
     let mut link = RemoteLink::connect(opts, 0).unwrap();
-    let mut actor = SimActor::new(
+    let mut actor = SimActor::sim(
         CubePick::new(cfg.task.clone()).unwrap(),
         cfg.human.clone(),
         seed,
-    );
+    )
+    .unwrap();
     let mut episodes = 0;
     loop {
         match actor.run_episode(&mut link) {
-            Ok(()) => episodes += 1,
+            Ok(_) => episodes += 1,
             Err(_) if link.finished() => return (episodes, link),
             Err(e) => panic!("actor {name}: {e}"),
         }
@@ -734,4 +735,63 @@ fn two_actors_train_with_the_asynchronous_schedule() {
     assert!(metrics
         .iter()
         .all(|m| m["acting_version"].as_u64() <= m["updates"].as_u64()));
+}
+
+#[test]
+fn a_remote_actor_discards_an_episode_and_the_server_keeps_nothing_of_it() {
+    use expo_hil::keyboard::{default_mapping, Keyboard};
+    use expo_hil::source::Replay;
+    use expo_learner::actor::{ActorConfig, EpisodeOutcome};
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(60);
+    let s = start(&cfg, dir.path(), |_| {});
+    let opts = ActorOptions::new(
+        &format!("ws://{}", s.addr),
+        "person",
+        &fingerprint(&cfg),
+        cfg.agent.replan,
+    );
+    let mut link = RemoteLink::connect(opts, 0).unwrap();
+    // Tab at tick 6: the first chunk's 4 steps were sent (and made durable)
+    // with the second decision, two more are unsent.
+    let keys = Replay::parse("\n\n\n\n\n\n09\n").unwrap();
+    let device = Keyboard::new(keys, default_mapping(), 6).unwrap();
+    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let mut actor = SimActor::new(env, &ActorConfig::default(), Box::new(device), 1).unwrap();
+    assert_eq!(
+        actor.run_episode(&mut link).unwrap(),
+        EpisodeOutcome::Discarded
+    );
+    loop {
+        match actor.run_episode(&mut link) {
+            Ok(_) => {}
+            Err(_) if link.finished() => break,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    drop(link);
+    s.thread.join().unwrap().unwrap();
+    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let (episodes, incomplete) = store.load_complete().unwrap();
+    assert!(
+        incomplete.is_empty(),
+        "the discarded episode's file is gone"
+    );
+    let numbers: Vec<u64> = episodes
+        .iter()
+        .filter_map(|e| e.meta.actor.as_ref().map(|a| a.episode))
+        .collect();
+    assert!(!numbers.is_empty() && !numbers.contains(&0), "{numbers:?}");
+    assert_eq!(numbers[0], 1, "the actor went on with its next episode");
+    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["trainer"]["discarded_episodes"].as_u64(), Some(1));
+    let stored: u64 = episodes
+        .iter()
+        .filter(|e| e.meta.actor.is_some())
+        .map(|e| e.len() as u64)
+        .sum();
+    assert_eq!(state["trainer"]["online_steps"].as_u64(), Some(stored));
 }

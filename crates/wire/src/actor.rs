@@ -57,6 +57,9 @@ pub enum ActorMessage {
         final_observation: Observation,
         stats: EpisodeStats,
     },
+    /// A person discarded the open episode: nothing of it is kept. Answered
+    /// by `Discarded` (also when the server holds nothing of it).
+    DiscardEpisode { episode: u64 },
     /// Keepalive; answered by `Pong`.
     Ping { nonce: u64 },
     /// Asks for the run's and every actor's statistics; answered by `Stats`.
@@ -86,6 +89,15 @@ pub struct EpisodeStats {
     pub q_sum: f64,
     /// Whether a human watched (and could intervene).
     pub watched: bool,
+    /// Actions the actor's safety clamps changed.
+    #[serde(default)]
+    pub clamps: u64,
+    /// The e-stop ended the episode.
+    #[serde(default)]
+    pub estop: bool,
+    /// A person's success/failure label ended it.
+    #[serde(default)]
+    pub labelled: bool,
 }
 
 /// How an episode ended, as the actor saw it.
@@ -133,6 +145,11 @@ pub enum ServerMessage {
     EpisodeStored {
         episode: u64,
         id: u64,
+    },
+    /// The episode was thrown away; `steps` of it had been held.
+    Discarded {
+        episode: u64,
+        steps: u64,
     },
     Pong {
         nonce: u64,

@@ -293,8 +293,12 @@ fn actor_messages_round_trip() {
                 edited: 1,
                 q_sum: 1.5,
                 watched: true,
+                clamps: 2,
+                estop: true,
+                labelled: false,
             },
         },
+        ActorMessage::DiscardEpisode { episode: 4 },
         ActorMessage::Ping { nonce: 5 },
     ];
     for m in msgs {

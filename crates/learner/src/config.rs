@@ -187,6 +187,30 @@ mod tests {
     }
 
     #[test]
+    fn the_actor_sections_in_docs_hil_md_parse() {
+        let doc = include_str!("../../../docs/hil.md");
+        // Every ```toml block of the doc, as one config.
+        let blocks: Vec<&str> = doc
+            .split("```toml")
+            .skip(1)
+            .filter_map(|b| b.split("```").next())
+            .collect();
+        assert_eq!(blocks.len(), 2);
+        let cfg = TrainConfig::from_toml(&blocks.join("\n")).unwrap();
+        let d = &cfg.actor.device;
+        assert_eq!(d.kind, crate::actor::DeviceKind::Gamepad);
+        let m = d.mapping.as_ref().unwrap();
+        assert_eq!(m.engage_button, Some(4));
+        assert_eq!(m.twist["z"].scale, -0.5);
+        assert_eq!(cfg.actor.safety.max_speed, Some(0.6));
+        let text = "[actor]\naction_map = { dims = [{ twist = \"x\" }, { twist = \"y\" }, { twist = \"z\" }, \"gripper\"] }\n";
+        let cfg = TrainConfig::from_toml(text).unwrap();
+        assert_eq!(cfg.actor.action_map.dims.len(), 4);
+        let err = TrainConfig::from_toml("[actor.device]\nkind = \"joystick\"\n").unwrap_err();
+        assert!(err.to_string().contains("joystick"), "{err}");
+    }
+
+    #[test]
     fn inconsistent_or_unknown_fields_are_named() {
         let err = TrainConfig::from_toml("[agent]\nreplan = 9\n").unwrap_err();
         assert!(

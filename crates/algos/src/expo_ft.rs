@@ -60,6 +60,10 @@ pub struct ExpoFtConfig {
     /// each round, drawn for [`BatchPurpose::Base`]); else on the critic's
     /// last minibatch, i.e. on everything stored.
     pub base_successful_only: bool,
+    /// Train the base policy on demonstrations plus the human segments of
+    /// online episodes (HG-DAgger's imitation data; its own batch each
+    /// round); excludes `base_successful_only`.
+    pub base_demos_and_human: bool,
     /// Base-policy (flow-matching) steps per update round; the first reuses
     /// the critic's last minibatch unless `base_successful_only`, the others
     /// draw their own. The paper takes one step (its pi0.5 starts from a
@@ -93,6 +97,7 @@ impl Default for ExpoFtConfig {
             flow_steps: 10,
             demo_fraction: None,
             base_successful_only: false,
+            base_demos_and_human: false,
             base_steps: 8,
             critic: EnsembleConfig::default(),
             critic_encoder: ObsEncoderConfig::default(),
@@ -109,6 +114,13 @@ impl ExpoFtConfig {
         let bad = |m: String| Err(AgentError::Config(m));
         if self.replan == 0 {
             return bad("replan (C) must be at least 1".into());
+        }
+        if self.base_successful_only && self.base_demos_and_human {
+            return bad(
+                "base_successful_only and base_demos_and_human both pick the base policy's \
+                 data: set one"
+                    .into(),
+            );
         }
         if self.base_steps == 0 {
             return bad(
@@ -626,7 +638,8 @@ impl ExpoFt {
         if let Some((batch, obs)) = last {
             let mut base_loss = 0.0;
             for i in 0..self.cfg.base_steps {
-                base_loss += if i == 0 && !self.cfg.base_successful_only {
+                let own = self.cfg.base_successful_only || self.cfg.base_demos_and_human;
+                base_loss += if i == 0 && !own {
                     self.base_step(&obs, &batch.base_actions)?
                 } else {
                     let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?;

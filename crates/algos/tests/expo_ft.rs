@@ -113,6 +113,10 @@ fn inconsistent_configs_are_refused_with_the_reason() {
         .to_string()
         .contains("target_subsample"));
     let mut cfg = tiny_config();
+    cfg.base_successful_only = true;
+    cfg.base_demos_and_human = true;
+    assert!(cfg.validate().unwrap_err().to_string().contains("set one"));
+    let mut cfg = tiny_config();
     cfg.base.horizon = 3;
     assert!(cfg
         .validate()
@@ -173,7 +177,9 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
     use expo_algos::expo_ft::BatchPurpose;
     for (successful_only, base_steps) in [(false, 1), (true, 1), (false, 3), (true, 3)] {
         let mut cfg = tiny_config();
-        cfg.base_successful_only = successful_only;
+        // The two ways to pick the base policy's own data behave alike here.
+        cfg.base_successful_only = successful_only && base_steps == 1;
+        cfg.base_demos_and_human = successful_only && base_steps == 3;
         cfg.base_steps = base_steps;
         let layout = Layout {
             cameras: vec!["side".into()],

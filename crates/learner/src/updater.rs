@@ -52,6 +52,8 @@ impl Sampling {
             demo_fraction: cfg.agent.demo_fraction,
             base_from: if cfg.agent.base_successful_only {
                 SampleFrom::SuccessfulOnly
+            } else if cfg.agent.base_demos_and_human {
+                SampleFrom::DemosAndHuman
             } else {
                 SampleFrom::All
             },

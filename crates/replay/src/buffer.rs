@@ -103,24 +103,60 @@ pub enum SampleFrom {
     Online,
     /// Episodes of either kind whose last step has `success`.
     SuccessfulOnly,
+    /// Demonstrations whole, plus every human segment (a maximal run of
+    /// `Source::Human` steps) of online episodes: the imitation data of
+    /// HG-DAgger. A chunk starting near a segment's end runs on into the
+    /// steps after it.
+    DemosAndHuman,
 }
 
 impl SampleFrom {
     /// Every filter, in declaration order.
-    pub const ALL: [SampleFrom; 4] = [
+    pub const ALL: [SampleFrom; 5] = [
         SampleFrom::All,
         SampleFrom::Demonstrations,
         SampleFrom::Online,
         SampleFrom::SuccessfulOnly,
+        SampleFrom::DemosAndHuman,
     ];
 
-    /// Whether `episode` passes this filter.
+    /// Whether `episode` passes this filter (wholly or in part).
     pub fn matches(self, episode: &Episode) -> bool {
-        match self {
+        !self.segments(episode).is_empty()
+    }
+
+    /// The `(first step, steps)` runs of `episode` this filter selects.
+    pub fn segments(self, episode: &Episode) -> Vec<(usize, usize)> {
+        let whole = vec![(0, episode.len())];
+        let take = match self {
             SampleFrom::All => true,
             SampleFrom::Demonstrations => episode.meta.kind == EpisodeKind::Demonstration,
             SampleFrom::Online => episode.meta.kind == EpisodeKind::Online,
             SampleFrom::SuccessfulOnly => episode.success(),
+            SampleFrom::DemosAndHuman if episode.meta.kind == EpisodeKind::Demonstration => true,
+            SampleFrom::DemosAndHuman => {
+                let mut runs = Vec::new();
+                let mut start = None;
+                for (t, s) in episode.steps.iter().enumerate() {
+                    match (s.source == Source::Human, start) {
+                        (true, None) => start = Some(t),
+                        (false, Some(a)) => {
+                            runs.push((a, t - a));
+                            start = None;
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(a) = start {
+                    runs.push((a, episode.len() - a));
+                }
+                return runs;
+            }
+        };
+        if take && episode.len() > 0 {
+            whole
+        } else {
+            Vec::new()
         }
     }
 }
@@ -132,6 +168,7 @@ impl fmt::Display for SampleFrom {
             SampleFrom::Demonstrations => "demonstrations",
             SampleFrom::Online => "online episodes",
             SampleFrom::SuccessfulOnly => "successful episodes",
+            SampleFrom::DemosAndHuman => "demonstrations and human segments",
         })
     }
 }
@@ -365,7 +402,9 @@ impl ReplayBuffer {
 
     /// Episodes `filter` selects.
     pub fn num_episodes(&self, filter: SampleFrom) -> usize {
-        self.indices.get(filter).episodes.len()
+        // Runs of one episode are pushed together: count where it changes.
+        let e = &self.indices.get(filter).episodes;
+        (0..e.len()).filter(|&i| i == 0 || e[i - 1] != e[i]).count()
     }
 
     /// Every episode held, in insertion order; [`ChunkStart::episode`]
@@ -509,8 +548,8 @@ impl ReplayBuffer {
     fn push(&mut self, episode: Episode) {
         let position = self.episodes.len();
         for filter in SampleFrom::ALL {
-            if filter.matches(&episode) {
-                self.indices.get_mut(filter).push(position, episode.len());
+            for (first, len) in filter.segments(&episode) {
+                self.indices.get_mut(filter).push(position, first, len);
             }
         }
         if let Some(first) = episode.steps.first() {
@@ -534,19 +573,23 @@ impl ReplayBuffer {
     }
 }
 
-/// The episodes one filter selects, with running step totals so that a
-/// uniform draw over steps is one binary search.
+/// The runs of steps one filter selects (whole episodes, or segments of
+/// them), with running step totals so that a uniform draw over steps is
+/// one binary search.
 #[derive(Default)]
 struct FilterIndex {
     /// Positions in `ReplayBuffer::episodes`.
     episodes: Vec<usize>,
-    /// `step_ends[i]`: steps in `episodes[..=i]`.
+    /// The first step of each run within its episode.
+    firsts: Vec<usize>,
+    /// `step_ends[i]`: steps in runs `..=i`.
     step_ends: Vec<usize>,
 }
 
 impl FilterIndex {
-    fn push(&mut self, episode: usize, len: usize) {
+    fn push(&mut self, episode: usize, first: usize, len: usize) {
         self.episodes.push(episode);
+        self.firsts.push(first);
         self.step_ends.push(self.total_steps() + len);
     }
 
@@ -565,7 +608,7 @@ impl FilterIndex {
         let first_step = slot.checked_sub(1).map_or(0, |prev| self.step_ends[prev]);
         ChunkStart {
             episode: self.episodes[slot],
-            t: step - first_step,
+            t: self.firsts[slot] + step - first_step,
         }
     }
 }
@@ -577,6 +620,7 @@ struct FilterIndices {
     demonstrations: FilterIndex,
     online: FilterIndex,
     successful: FilterIndex,
+    demos_and_human: FilterIndex,
 }
 
 impl FilterIndices {
@@ -586,6 +630,7 @@ impl FilterIndices {
             SampleFrom::Demonstrations => &self.demonstrations,
             SampleFrom::Online => &self.online,
             SampleFrom::SuccessfulOnly => &self.successful,
+            SampleFrom::DemosAndHuman => &self.demos_and_human,
         }
     }
 
@@ -595,6 +640,7 @@ impl FilterIndices {
             SampleFrom::Demonstrations => &mut self.demonstrations,
             SampleFrom::Online => &mut self.online,
             SampleFrom::SuccessfulOnly => &mut self.successful,
+            SampleFrom::DemosAndHuman => &mut self.demos_and_human,
         }
     }
 }

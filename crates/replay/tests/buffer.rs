@@ -644,3 +644,30 @@ fn next_episode_id_of_an_in_memory_buffer_is_one_past_the_largest_id() {
     buffer.insert(online(2, 3, Ending::Success)).unwrap();
     assert_eq!(buffer.next_episode_id(), 5);
 }
+
+#[test]
+fn demos_and_human_segments_draw_only_demo_steps_and_human_runs() {
+    let mut a = online(1, 10, Ending::TimeLimit);
+    for t in [2, 3, 4, 8, 9] {
+        a.steps[t].source = Source::Human;
+    }
+    let b = online(2, 6, Ending::Success); // no human step
+    let demo = episode(3, EpisodeKind::Demonstration, 4, Ending::Success);
+    let buffer = buffer_of(vec![a, b, demo]);
+    let f = SampleFrom::DemosAndHuman;
+    // Runs 2..5 and 8..10 of episode 0, all of the demonstration.
+    assert_eq!(buffer.len_steps(f), 3 + 2 + 4);
+    assert_eq!(buffer.num_episodes(f), 2);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let starts = buffer.sample_starts(2000, f, &mut rng).unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    for s in &starts {
+        let step = &buffer.episodes()[s.episode].steps[s.t];
+        assert!(
+            matches!(step.source, Source::Human | Source::Demonstration),
+            "{s:?} is a policy step"
+        );
+        seen.insert((s.episode, s.t));
+    }
+    assert_eq!(seen.len(), 9, "every selected step is drawn: {seen:?}");
+}

@@ -153,7 +153,7 @@ impl SampleFrom {
                 return runs;
             }
         };
-        if take && episode.len() > 0 {
+        if take && !episode.is_empty() {
             whole
         } else {
             Vec::new()

@@ -35,6 +35,20 @@ if [ ! -f "$openpi_stamp" ]; then
   touch "$openpi_stamp"
 fi
 
+# gymnasium + numpy (PyPI), for the gymnasium bridge's tests (crates/gym): the
+# bridge script runs under PYTHONPATH=.deps/gym.
+gymnasium_version=1.2.3
+numpy_version=2.2.6
+gym="$deps/gym"
+gym_stamp="$deps/setup-gym-$gymnasium_version-numpy-$numpy_version.ok"
+if [ ! -f "$gym_stamp" ]; then
+  echo "setup: installing gymnasium $gymnasium_version, numpy $numpy_version into $gym" >&2
+  rm -rf "$gym" "$deps"/setup-gym-[0-9]*.ok
+  "$python" -m pip install --root-user-action=ignore --disable-pip-version-check --no-warn-script-location \
+    --quiet --target "$gym" "gymnasium==$gymnasium_version" "numpy==$numpy_version"
+  touch "$gym_stamp"
+fi
+
 if [ -f "$stamp" ] && [ -f "$target/torch/lib/libtorch.so" ]; then
   exit 0
 fi

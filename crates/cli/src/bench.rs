@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use expo_core::Env;
 use expo_sim::{CubePick, CubePickConfig, ScriptedExpert};
@@ -21,6 +21,9 @@ pub enum Target {
     /// asynchronous one (default nets, one round per 40 steps): the actor's
     /// wall time and decision latency, and the rounds done.
     Schedules,
+    /// A gymnasium env through the bridge against the same env stepped in
+    /// Python alone (`--gym-config`, e.g. crates/gym/examples/tiny.toml).
+    Gym,
 }
 
 #[derive(Args)]
@@ -30,6 +33,9 @@ pub struct BenchArgs {
     /// Env steps per measurement.
     #[arg(long, default_value_t = 3000)]
     pub steps: usize,
+    /// The bridge config (`bench gym`).
+    #[arg(long, default_value = "crates/gym/examples/tiny.toml")]
+    pub gym_config: std::path::PathBuf,
     /// Online steps per schedule (`bench schedules`).
     #[arg(long, default_value_t = 800)]
     pub online_steps: u64,
@@ -38,12 +44,24 @@ pub struct BenchArgs {
     pub image_size: u32,
 }
 
+fn bench_gym(args: &BenchArgs) -> Result<()> {
+    let path = &args.gym_config;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("read the bridge config {}", path.display()))?;
+    let cfg = expo_gym::GymConfig::from_toml_str(&text)?;
+    let report = expo_gym::bridge_overhead(&cfg, args.steps)?;
+    println!("{} ({} steps, {})", cfg.env_id, args.steps, path.display());
+    println!("{report}");
+    Ok(())
+}
+
 pub fn run(args: &BenchArgs) -> Result<()> {
     match args.target {
         Target::Sim => bench_sim(args),
         Target::Learner => bench_learner(args),
         Target::Serve => crate::bench_serve::bench_serve(),
         Target::Schedules => crate::bench_serve::bench_schedules(args.online_steps),
+        Target::Gym => bench_gym(args),
     }
 }
 

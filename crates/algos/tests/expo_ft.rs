@@ -125,21 +125,28 @@ fn inconsistent_configs_are_refused_with_the_reason() {
         .contains("base.horizon"));
 }
 
-#[test]
-fn acting_returns_c_actions_within_bounds() {
-    let _t = torch_lock();
+/// A tiny agent (one 16x16 camera, 3-d proprio, 2-d actions) and an
+/// observation for it.
+fn tiny_agent() -> (ExpoFt, expo_core::Observation) {
     let layout = Layout {
         cameras: vec!["side".into()],
         proprio_dim: 3,
         action_dim: 2,
     };
-    let mut agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
+    let agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
     let mut cameras = std::collections::BTreeMap::new();
     cameras.insert("side".to_string(), expo_core::Image::black(16, 16));
     let obs = expo_core::Observation {
         cameras,
         proprio: vec![0.1, 0.2, 0.3],
     };
+    (agent, obs)
+}
+
+#[test]
+fn acting_returns_c_actions_within_bounds() {
+    let _t = torch_lock();
+    let (mut agent, obs) = tiny_agent();
     let d = agent.act(&obs).unwrap();
     assert_eq!(d.chunk.len(), 2 * 2);
     assert!(d.chunk.iter().all(|v| (-1.0..=1.0).contains(v)));
@@ -207,18 +214,7 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
 fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     use expo_algos::expo_ft::Acting;
     let _t = torch_lock();
-    let layout = Layout {
-        cameras: vec!["side".into()],
-        proprio_dim: 3,
-        action_dim: 2,
-    };
-    let mut agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
-    let mut cameras = std::collections::BTreeMap::new();
-    cameras.insert("side".to_string(), expo_core::Image::black(16, 16));
-    let obs = expo_core::Observation {
-        cameras,
-        proprio: vec![0.1, 0.2, 0.3],
-    };
+    let (mut agent, obs) = tiny_agent();
     let mut copy = agent.acting_copy(7).unwrap();
     assert_eq!(copy.version(), 0);
     // Same weights and the same RNG state: the same decision, bit for bit.

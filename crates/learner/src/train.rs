@@ -112,6 +112,9 @@ pub struct EpisodeMetrics {
     pub success: bool,
     pub length: usize,
     pub intervention_rate: f32,
+    /// A human chose at least one of its steps.
+    #[serde(default)]
+    pub intervened: bool,
     pub watched: bool,
     /// Actions the safety clamps changed.
     #[serde(default)]
@@ -1044,6 +1047,7 @@ impl Trainer {
             success: episode.success(),
             length: episode.len(),
             intervention_rate: episode.intervention_rate(),
+            intervened: episode.intervention_rate() > 0.0,
             watched: s.watched,
             clamps: s.clamps,
             estop: s.estop,

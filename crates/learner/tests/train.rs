@@ -273,5 +273,9 @@ fn a_discarded_episode_never_reaches_the_replay() {
         "no file of the discarded episode is left"
     );
     assert_eq!(stored.len(), buffer.episodes().len());
-    assert_eq!(metric_lines(&run).len(), 1);
+    let lines = metric_lines(&run);
+    assert_eq!(lines.len(), 1);
+    // The keyboard never engaged: no human step.
+    assert_eq!(lines[0]["intervened"], false);
+    assert_eq!(lines[0]["intervention_rate"], 0.0);
 }

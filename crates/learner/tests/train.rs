@@ -205,6 +205,13 @@ fn the_asynchronous_schedule_updates_beside_acting_within_its_budget() {
         .iter()
         .all(|l| get(l, "acting_version") <= get(l, "updates")));
     assert!(lines.iter().any(|l| get(l, "acting_version") > 0));
+    // The episode-level flag agrees with the rate, and the simulated human
+    // did step in.
+    for l in &lines {
+        let rate = l["intervention_rate"].as_f64().unwrap();
+        assert_eq!(l["intervened"].as_bool().unwrap(), rate > 0.0);
+    }
+    assert!(lines.iter().any(|l| l["intervened"] == true));
     // The last checkpoint holds the agent as it ended.
     let env = CubePick::new(cfg.task.clone()).unwrap();
     let layout = Layout::new(env.observation_spec(), env.action_spec());

@@ -5,10 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use expo_learner::actor::{build_device, DeviceKind, EpisodeOutcome, SimActor};
+use expo_learner::actor::{build_device, Actor, DeviceKind, EpisodeOutcome};
 use expo_learner::{TrainConfig, Trainer};
 use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeOptions, Server};
-use expo_sim::CubePick;
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -148,7 +147,7 @@ pub fn act(args: &ActArgs) -> Result<()> {
     opts.api_key = args.api_key.clone();
     let mut link = RemoteLink::connect(opts, args.first_episode)
         .with_context(|| format!("connecting to {}", args.server))?;
-    let env = CubePick::new(cfg.task.clone())?;
+    let env = expo_learner::task::make_env(&cfg)?;
     let mut device_cfg = cfg.actor.device.clone();
     if let Some(d) = args.device {
         device_cfg.kind = d.into();
@@ -165,7 +164,7 @@ pub fn act(args: &ActArgs) -> Result<()> {
         args.actor,
         device.name()
     );
-    let mut actor = SimActor::new(env, &cfg.actor, device, args.seed)?;
+    let mut actor = Actor::new(env, &cfg.actor, device, args.seed)?;
     let mut done = 0u64;
     while args.episodes.is_none_or(|n| done < n) {
         match actor.run_episode(&mut link) {

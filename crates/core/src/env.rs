@@ -42,4 +42,30 @@ pub trait Env {
     /// Executes one action. Wrong-length and non-finite actions are errors;
     /// finite values outside the bounds are clamped.
     fn step(&mut self, action: &Action) -> Result<Transition, EnvError>;
+    /// The simulator itself, for code that reads its privileged state (the
+    /// scripted expert, task progress); `None` for robots and bridges.
+    fn sim(&self) -> Option<&dyn std::any::Any> {
+        None
+    }
+}
+
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn observation_spec(&self) -> &ObservationSpec {
+        (**self).observation_spec()
+    }
+    fn action_spec(&self) -> &ActionSpec {
+        (**self).action_spec()
+    }
+    fn control_hz(&self) -> f32 {
+        (**self).control_hz()
+    }
+    fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
+        (**self).reset(seed)
+    }
+    fn step(&mut self, action: &Action) -> Result<Transition, EnvError> {
+        (**self).step(action)
+    }
+    fn sim(&self) -> Option<&dyn std::any::Any> {
+        (**self).sim()
+    }
 }

@@ -257,6 +257,10 @@ impl<E: Env> Env for SafeEnv<E> {
         self.env.control_hz()
     }
 
+    fn sim(&self) -> Option<&dyn std::any::Any> {
+        self.env.sim()
+    }
+
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
         let obs = self.env.reset(seed)?;
         self.proprio = obs.proprio.clone();

@@ -314,7 +314,12 @@ impl<E: Env + 'static> Actor<E> {
         device: Box<dyn Device>,
         seed: u64,
     ) -> Result<Self, LearnerError> {
-        cfg.action_map.validate(env.action_spec().dim())?;
+        if matches!(
+            cfg.device.kind,
+            DeviceKind::Keyboard | DeviceKind::Spacemouse | DeviceKind::Gamepad
+        ) {
+            cfg.action_map.validate(env.action_spec().dim())?;
+        }
         Ok(Self {
             env: SafeEnv::new(env, cfg.safety.clone())?,
             device,
@@ -361,7 +366,7 @@ impl<E: Env + 'static> Actor<E> {
                     Some(input) => input,
                     None => self.device.tick(&World {
                         observation: &obs,
-                        sim: Some(self.env.inner() as &dyn std::any::Any),
+                        sim: self.env.sim(),
                     })?,
                 };
                 if input.estop {

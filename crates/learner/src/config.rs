@@ -24,6 +24,10 @@ pub struct TrainConfig {
     pub agent: ExpoFtConfig,
     /// The actor: intervention device, hand-back, safety clamps.
     pub actor: ActorConfig,
+    /// Train on a gymnasium env through the bridge instead of cube-pick
+    /// (`[task]` is then unused).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gym: Option<crate::task::GymTask>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod metrics;
 pub mod plot;
+pub mod task;
 pub mod train;
 mod updater;
 

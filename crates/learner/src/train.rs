@@ -27,13 +27,15 @@ use expo_replay::{
     ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader,
 };
 use expo_sim::{expert_episode, CubePick, ScriptedExpert};
+
+use crate::task::{make_env, task_name, BoxEnv, Normalized};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::actor::{
-    build_device, ActingStats, EpisodeEnd, EpisodeOutcome, EpisodeTicket, Link, SimActor,
+    build_device, ActingStats, Actor, EpisodeEnd, EpisodeOutcome, EpisodeTicket, Link,
 };
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
@@ -201,7 +203,7 @@ pub struct EvalOutcome {
 /// evaluation seeds.
 pub fn evaluate(
     agent: &mut dyn Acting,
-    env: &mut CubePick,
+    env: &mut dyn Env,
     trials: usize,
     base_only: bool,
 ) -> Result<EvalOutcome, LearnerError> {
@@ -221,7 +223,10 @@ pub fn evaluate(
                 let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;
                 steps += 1;
                 obs = t.observation;
-                best = best.max(expo_sim::intervention::progress(env.state(), env.config()));
+                // Task progress where the env is the built-in sim (0 elsewhere).
+                if let Some(sim) = env.sim().and_then(|s| s.downcast_ref::<CubePick>()) {
+                    best = best.max(expo_sim::intervention::progress(sim.state(), sim.config()));
+                }
                 if t.terminated || t.truncated {
                     successes += usize::from(t.success);
                     progress += f64::from(best);
@@ -247,8 +252,10 @@ pub struct Trainer {
     /// The in-process actor, built by the first `run` (a server never
     /// needs one) and absent while an episode runs (it borrows the trainer
     /// as its link).
-    actor: Option<SimActor>,
-    eval_env: CubePick,
+    actor: Option<Actor<BoxEnv>>,
+    eval_env: BoxEnv,
+    /// The task's name (episode metadata, the replay's header).
+    task: String,
     /// Locked by the update thread for one round at a time under the
     /// asynchronous schedule; uncontended otherwise.
     agent: Arc<Mutex<ExpoFt>>,
@@ -307,14 +314,14 @@ impl Trainer {
             what: format!("write {}/config.toml", out.display()),
             source: e,
         })?;
-        let env = CubePick::new(cfg.task.clone())?;
-        let eval_env = CubePick::new(cfg.task.clone())?;
-        let layout = Layout::new(env.observation_spec(), env.action_spec());
+        let eval_env = make_env(&cfg)?;
+        let task = task_name(&cfg);
+        let layout = Layout::new(eval_env.observation_spec(), eval_env.action_spec());
         let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, Device::Cpu)?;
         let header = StoreHeader::new(
-            "cube-pick",
-            env.observation_spec().clone(),
-            env.action_spec().clone(),
+            &task,
+            eval_env.observation_spec().clone(),
+            eval_env.action_spec().clone(),
         );
         let store = EpisodeStore::create_or_open(&out.join("replay"), header)?;
         let buffer = ReplayBuffer::open(store)?;
@@ -368,6 +375,7 @@ impl Trainer {
             out: out.to_path_buf(),
             actor: None,
             eval_env,
+            task,
             agent: Arc::new(Mutex::new(agent)),
             buffer: Arc::new(RwLock::new(buffer)),
             updater: None,
@@ -411,6 +419,14 @@ impl Trainer {
         &self.state
     }
 
+    /// What the run's env observes and takes.
+    pub fn specs(&self) -> (&expo_core::ObservationSpec, &expo_core::ActionSpec) {
+        (
+            self.eval_env.observation_spec(),
+            self.eval_env.action_spec(),
+        )
+    }
+
     pub fn buffer(&self) -> RwLockReadGuard<'_, ReplayBuffer> {
         read(&self.buffer)
     }
@@ -436,6 +452,15 @@ impl Trainer {
     fn collect_demos(&mut self) -> Result<(), LearnerError> {
         let want = self.cfg.demos.episodes;
         let mut attempt = 0u64;
+        // The demonstrator's own env (seeded resets make the demos the same
+        // whichever instance records them).
+        let mut demo_env = match &self.cfg.gym {
+            None => DemoEnv::Sim(CubePick::new(self.cfg.task.clone())?),
+            Some(g) => DemoEnv::Gym(Normalized::new(Box::new(
+                expo_gym::GymEnv::spawn(&g.bridge)
+                    .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
+            ))),
+        };
         while self.buffer().num_episodes(SampleFrom::Demonstrations) < want {
             if attempt > 20 * want as u64 {
                 return Err(LearnerError::Config(format!(
@@ -452,12 +477,21 @@ impl Trainer {
             attempt += 1;
             let meta = EpisodeMeta {
                 id: self.buffer().next_episode_id(),
-                task: "cube-pick".into(),
+                task: self.task.clone(),
                 kind: EpisodeKind::Demonstration,
                 seed,
                 actor: None,
             };
-            let episode = expert_episode(&mut self.eval_env, &mut expert, meta)?;
+            let noise_seed = mix(self.cfg.seed, STREAM_EXPERT, attempt);
+            let episode = match (&mut demo_env, &self.cfg.gym) {
+                (DemoEnv::Gym(env), Some(g)) => {
+                    g.demo.episode(env, meta, noise_seed, GYM_DEMO_MAX_STEPS)?
+                }
+                (DemoEnv::Sim(env), _) => expert_episode(env, &mut expert, meta)?,
+                (DemoEnv::Gym(_), None) => {
+                    return Err(LearnerError::Config("a gym demo env without [gym]".into()))
+                }
+            };
             if episode.success() {
                 self.buffer_mut().insert(episode)?;
             }
@@ -623,9 +657,9 @@ impl Trainer {
         let mut actor = match self.actor.take() {
             Some(a) => a,
             None => {
-                let env = CubePick::new(self.cfg.task.clone())?;
+                let env = make_env(&self.cfg)?;
                 let device = build_device(&self.cfg.actor.device, &self.cfg.human, self.cfg.seed)?;
-                SimActor::new(env, &self.cfg.actor, device, self.cfg.seed)?
+                Actor::new(env, &self.cfg.actor, device, self.cfg.seed)?
             }
         };
         let result = self.online_loop(&mut actor);
@@ -687,7 +721,7 @@ impl Trainer {
         })
     }
 
-    fn online_loop(&mut self, actor: &mut SimActor) -> Result<(), LearnerError> {
+    fn online_loop(&mut self, actor: &mut Actor<BoxEnv>) -> Result<(), LearnerError> {
         while self.state.phase == Phase::Online {
             if self.done_or_finish()? {
                 break;
@@ -777,7 +811,7 @@ impl Trainer {
         self.say(format!(
             "eval at {} online steps ({:.1} robot minutes): {successes}/{trials}",
             self.state.online_steps,
-            self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0
+            self.state.online_steps as f64 / f64::from(self.eval_env.control_hz()) / 60.0
         ));
         if let Some(bar) = &self.bar {
             bar.set_message(format!("last eval {successes}/{trials}"));
@@ -842,6 +876,15 @@ fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
     }
 }
 
+/// Where demonstrations are recorded.
+enum DemoEnv {
+    Sim(CubePick),
+    Gym(Normalized),
+}
+
+/// A gym demonstration that has not ended by then is cut off.
+const GYM_DEMO_MAX_STEPS: usize = 1000;
+
 /// The actor name of episodes recorded in-process.
 pub const LOCAL_ACTOR: &str = "local";
 
@@ -849,6 +892,7 @@ pub const LOCAL_ACTOR: &str = "local";
 /// (the file is created with the first step), held in memory for the
 /// replay buffer once it ends.
 struct OpenEpisode {
+    task: String,
     actor_episode: Option<u64>,
     seed: u64,
     id: Option<u64>,
@@ -860,7 +904,7 @@ impl OpenEpisode {
     fn meta(&self, actor: &str, id: u64) -> EpisodeMeta {
         EpisodeMeta {
             id,
-            task: "cube-pick".into(),
+            task: self.task.clone(),
             kind: EpisodeKind::Online,
             seed: self.seed,
             actor: self.actor_episode.map(|episode| ActorEpisode {
@@ -895,6 +939,7 @@ fn reopen_remote_episodes(
         open.insert(
             actor.actor,
             OpenEpisode {
+                task: meta.task.clone(),
                 actor_episode: Some(actor.episode),
                 seed: meta.seed,
                 id: Some(id),
@@ -949,6 +994,7 @@ impl Trainer {
         self.open.insert(
             actor.to_string(),
             OpenEpisode {
+                task: self.task.clone(),
                 actor_episode,
                 seed,
                 id: None,
@@ -1043,7 +1089,9 @@ impl Trainer {
             episode: self.state.online_episodes,
             actor: (actor != LOCAL_ACTOR).then(|| actor.to_string()),
             online_steps: self.state.online_steps,
-            robot_minutes: self.state.online_steps as f64 / self.cfg.task.control_hz as f64 / 60.0,
+            robot_minutes: self.state.online_steps as f64
+                / f64::from(self.eval_env.control_hz())
+                / 60.0,
             success: episode.success(),
             length: episode.len(),
             intervention_rate: episode.intervention_rate(),

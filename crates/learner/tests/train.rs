@@ -286,3 +286,94 @@ fn a_discarded_episode_never_reaches_the_replay() {
     assert_eq!(lines[0]["intervened"], false);
     assert_eq!(lines[0]["intervention_rate"], 0.0);
 }
+
+/// The bridge fixture env (python/tests/tiny_env.py), or `None` after
+/// saying why when Python or `.deps/gym` is missing.
+fn gym_fixture() -> Option<expo_gym::GymConfig> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let deps = root.join(".deps/gym");
+    if !deps.join("gymnasium").is_dir() {
+        eprintln!(
+            "SKIPPED: gymnasium not installed in {}; run scripts/setup.sh",
+            deps.display()
+        );
+        return None;
+    }
+    let mut cfg = expo_gym::GymConfig::from_toml_str(
+        r#"
+        env_id = "ExpoTiny-v0"
+        imports = ["tiny_env"]
+        state_keys = ["state"]
+        success_key = "is_success"
+        forward_stderr = false
+        cameras = { "pixels/top" = "top" }
+        "#,
+    )
+    .unwrap();
+    cfg.pythonpath = vec![deps, root.join("python/tests")];
+    let runs = std::process::Command::new(cfg.python_executable())
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !runs {
+        eprintln!("SKIPPED: no Python 3 for the gym bridge");
+        return None;
+    }
+    Some(cfg)
+}
+
+#[test]
+fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
+    let Some(bridge) = gym_fixture() else { return };
+    let _torch = torch_lock();
+    let mut cfg = tiny();
+    // The fixture succeeds after 3 steps whose actions are positive in both
+    // dimensions: the scripted pick toward a far target does that.
+    cfg.gym = Some(expo_learner::task::GymTask {
+        bridge,
+        demo: expo_learner::task::ScriptedPick {
+            target: [50.0, 50.0, 0.0],
+            tcp: [0, 1, 2],
+            step_m: 0.1,
+            gripper_open: 0.0,
+            gripper_close: 0.0,
+            close_ticks: 6,
+            reach_tol: 0.01,
+            noise: 0.0,
+        },
+    });
+    cfg.actor.device.kind = expo_learner::actor::DeviceKind::None;
+    cfg.online.steps = 40;
+    cfg.eval.every = 20;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(cfg.clone(), dir.path(), false, false).unwrap();
+    let summary = t.run(Limits::default()).unwrap();
+    assert!(summary.online_steps >= 40);
+    let (obs, act) = t.specs();
+    assert_eq!((obs.cameras[0].height, act.dim()), (16, 2));
+    let buffer = t.buffer();
+    let demos: Vec<_> = buffer
+        .episodes()
+        .iter()
+        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
+        .collect();
+    assert_eq!(demos.len(), 2);
+    assert!(demos
+        .iter()
+        .all(|e| e.success() && e.meta.task == "ExpoTiny-v0"));
+    // The demonstrator's actions are stored in the policy's units: both
+    // positive and within [-1, 1].
+    assert!(demos[0].steps.iter().all(|s| s
+        .action
+        .as_slice()
+        .iter()
+        .all(|v| *v > 0.0 && *v <= 1.0)));
+    let online = buffer.num_episodes(expo_replay::SampleFrom::Online);
+    assert!(online >= 1);
+    assert_eq!(metric_lines(dir.path()).len(), online);
+    // The config, with its [gym] section, reads back for --resume.
+    drop(buffer);
+    drop(t);
+    let again = Trainer::open(TrainConfig::default(), dir.path(), true, false).unwrap();
+    assert_eq!(again.config().gym, cfg.gym);
+}

@@ -9,7 +9,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use expo_algos::expo_ft::Decision;
-use expo_core::{Env, Observation, ObservationSpec, StepRecord};
+use expo_core::{Observation, ObservationSpec, StepRecord};
 use expo_learner::actor::{ActingStats, EpisodeEnd, Link};
 use expo_learner::train::Phase;
 use expo_learner::{TrainConfig, Trainer};
@@ -63,7 +63,10 @@ impl ServeOptions {
 /// What actor and server must agree on: the task (cameras, image size,
 /// dynamics) and the chunking. Hex of a CRC-32 over their TOML.
 pub fn fingerprint(cfg: &TrainConfig) -> String {
-    let task = toml_of(&cfg.task);
+    let task = match &cfg.gym {
+        None => toml_of(&cfg.task),
+        Some(g) => toml_of(&g.bridge),
+    };
     let chunk = format!("horizon={} replan={}", cfg.agent.horizon, cfg.agent.replan);
     format!(
         "{:08x}",
@@ -146,10 +149,10 @@ impl Server {
         })?;
         trainer.prepare()?;
         let cfg = trainer.config().clone();
-        let env =
-            expo_sim::CubePick::new(cfg.task.clone()).map_err(expo_learner::LearnerError::from)?;
-        let spec = env.observation_spec().clone();
-        let action_dim = env.action_spec().dim();
+        let (spec, action_dim) = {
+            let (obs, act) = trainer.specs();
+            (obs.clone(), act.dim())
+        };
         opts.observation_keys.check(&spec)?;
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));

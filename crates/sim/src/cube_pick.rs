@@ -408,6 +408,10 @@ impl Env for CubePick {
             success,
         })
     }
+
+    fn sim(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
+    }
 }
 
 fn build_world(cfg: &CubePickConfig, s: &CubePickState) -> (PhysicsWorld, Bodies) {

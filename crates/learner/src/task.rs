@@ -152,7 +152,7 @@ impl Normalized {
             .collect()
     }
 
-    fn from_unit(&self, a: &[f32]) -> Vec<f32> {
+    fn to_env(&self, a: &[f32]) -> Vec<f32> {
         let s = self.env.action_spec();
         a.iter()
             .enumerate()
@@ -176,7 +176,7 @@ impl Env for Normalized {
     }
     fn step(&mut self, action: &Action) -> Result<Transition, EnvError> {
         self.unit.validate(action)?;
-        let a = Action::new(self.from_unit(action.as_slice()));
+        let a = Action::new(self.to_env(action.as_slice()));
         self.env.step(&a)
     }
     fn sim(&self) -> Option<&dyn std::any::Any> {

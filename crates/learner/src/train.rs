@@ -455,7 +455,7 @@ impl Trainer {
         // The demonstrator's own env (seeded resets make the demos the same
         // whichever instance records them).
         let mut demo_env = match &self.cfg.gym {
-            None => DemoEnv::Sim(CubePick::new(self.cfg.task.clone())?),
+            None => DemoEnv::Sim(Box::new(CubePick::new(self.cfg.task.clone())?)),
             Some(g) => DemoEnv::Gym(Normalized::new(Box::new(
                 expo_gym::GymEnv::spawn(&g.bridge)
                     .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
@@ -878,7 +878,7 @@ fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
 
 /// Where demonstrations are recorded.
 enum DemoEnv {
-    Sim(CubePick),
+    Sim(Box<CubePick>),
     Gym(Normalized),
 }
 

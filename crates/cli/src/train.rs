@@ -52,10 +52,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     println!("SFT policy:     {}", fmt(&s.sft));
     println!("latest eval:    {}", fmt(&s.last));
     match s.first_perfect_at {
-        Some(steps) => println!(
-            "first perfect:  {steps} online steps ({:.1} robot minutes at 10 Hz)",
-            steps as f64 / 600.0
-        ),
+        Some(steps) => {
+            let hz = trainer.control_hz();
+            println!(
+                "first perfect:  {steps} online steps ({:.1} robot minutes at {hz} Hz)",
+                steps as f64 / f64::from(hz) / 60.0
+            )
+        }
         None => println!("first perfect:  not reached"),
     }
     println!(

@@ -419,6 +419,11 @@ impl Trainer {
         &self.state
     }
 
+    /// The run's env's control rate (ticks per second).
+    pub fn control_hz(&self) -> f32 {
+        self.eval_env.control_hz()
+    }
+
     /// What the run's env observes and takes.
     pub fn specs(&self) -> (&expo_core::ObservationSpec, &expo_core::ActionSpec) {
         (

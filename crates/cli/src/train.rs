@@ -7,7 +7,6 @@ use clap::Args;
 use expo_algos::expo_ft::{ExpoFt, Layout};
 use expo_core::Env;
 use expo_learner::{checkpoint, evaluate, Limits, TrainConfig, Trainer};
-use expo_sim::CubePick;
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -94,20 +93,23 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         )
     })?;
     let cfg = checkpoint::load_config(&dir)?;
-    let mut env = CubePick::new(cfg.task.clone())?;
+    let mut env = expo_learner::task::make_env(&cfg)?;
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu)?;
     let state = checkpoint::load(&dir, &mut agent)?;
-    let out = evaluate(&mut agent, &mut env, args.trials, args.base_only)?;
+    let out = evaluate(&mut agent, &mut *env, args.trials, args.base_only)?;
+    // Task progress is cube-pick's (read from the sim's state).
+    let progress = match cfg.gym {
+        None => format!(", mean best progress {:.2} of 4", out.mean_progress),
+        Some(_) => String::new(),
+    };
     println!(
-        "{}/{} successes ({} policy, checkpoint at {} online steps, mean length {:.1} steps, \
-         mean best progress {:.2} of 4)",
+        "{}/{} successes ({} policy, checkpoint at {} online steps, mean length {:.1} steps{progress})",
         out.successes,
         args.trials,
         if args.base_only { "base" } else { "EXPO-FT" },
         state.online_steps,
         out.mean_length,
-        out.mean_progress
     );
     Ok(())
 }

@@ -169,12 +169,26 @@ fn run_actor(addr: SocketAddr, cfg: &TrainConfig, name: &str, seed: u64) -> (u64
     }
 }
 
-#[test]
-fn two_actors_train_together_into_one_replay() {
-    let _t = torch_lock();
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny(150);
-    let s = start(&cfg, dir.path(), |_| {});
+/// The run's checkpointed state (`state.json`).
+fn checkpoint_state(dir: &Path) -> serde_json::Value {
+    let ckpt = expo_learner::checkpoint::locate(&dir.join("checkpoint")).unwrap();
+    serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap()
+}
+
+/// What two actors left behind once `cfg`'s run is done.
+struct TwoActors {
+    /// Steps in stored online episodes.
+    stored: u64,
+    state: serde_json::Value,
+    metrics: Vec<serde_json::Value>,
+}
+
+/// Two actors ("left", "right") train together until the run is done;
+/// checks what every schedule must hold: both stored episodes, each
+/// counted under its own name, every counted step in exactly one stored
+/// episode, one metrics line per episode.
+fn train_two_actors(cfg: &TrainConfig, dir: &Path) -> TwoActors {
+    let s = start(cfg, dir, |_| {});
     let addr = s.addr;
     let (c1, c2) = (cfg.clone(), cfg.clone());
     let a = std::thread::spawn(move || run_actor(addr, &c1, "left", 1));
@@ -187,7 +201,7 @@ fn two_actors_train_together_into_one_replay() {
         na >= 1 && nb >= 1,
         "both actors stored episodes: {na}, {nb}"
     );
-    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let store = EpisodeStore::open(&dir.join("replay")).unwrap();
     let (episodes, incomplete) = store.load_complete().unwrap();
     assert!(incomplete.is_empty());
     let online: Vec<_> = episodes.iter().filter(|e| e.meta.actor.is_some()).collect();
@@ -198,20 +212,26 @@ fn two_actors_train_together_into_one_replay() {
             .count() as u64
     };
     assert_eq!((by("left"), by("right")), (na, nb));
-    // Every step the server counted is in exactly one stored episode.
-    let stored: usize = online.iter().map(|e| e.len()).sum();
-    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
-    let state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
-    assert_eq!(
-        state["trainer"]["online_steps"].as_u64().unwrap(),
-        stored as u64
-    );
-    assert!(stored as u64 >= 150);
-    let metrics = expo_learner::metrics::read_lines(&dir.path().join("metrics.jsonl")).unwrap();
+    let stored = online.iter().map(|e| e.len() as u64).sum();
+    let state = checkpoint_state(dir);
+    assert_eq!(state["trainer"]["online_steps"].as_u64().unwrap(), stored);
+    let metrics = expo_learner::metrics::read_lines(&dir.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.len() as u64, na + nb);
     assert!(metrics.iter().any(|m| m["actor"] == "left"));
     assert!(metrics.iter().any(|m| m["actor"] == "right"));
+    TwoActors {
+        stored,
+        state,
+        metrics,
+    }
+}
+
+#[test]
+fn two_actors_train_together_into_one_replay() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let run = train_two_actors(&tiny(150), dir.path());
+    assert!(run.stored >= 150);
 }
 
 #[test]
@@ -703,36 +723,16 @@ fn two_actors_train_with_the_asynchronous_schedule() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = tiny(150);
     cfg.online.schedule = expo_learner::Schedule::Async { every: 10 };
-    let s = start(&cfg, dir.path(), |_| {});
-    let addr = s.addr;
-    let (c1, c2) = (cfg.clone(), cfg.clone());
-    let a = std::thread::spawn(move || run_actor(addr, &c1, "left", 1));
-    let b = std::thread::spawn(move || run_actor(addr, &c2, "right", 2));
-    let (na, _) = a.join().unwrap();
-    let (nb, _) = b.join().unwrap();
-    s.thread.join().unwrap().unwrap();
-    assert!(na >= 1 && nb >= 1, "{na}, {nb}");
-    let store = EpisodeStore::open(&dir.path().join("replay")).unwrap();
-    let (episodes, incomplete) = store.load_complete().unwrap();
-    assert!(incomplete.is_empty());
-    let stored: u64 = episodes
-        .iter()
-        .filter(|e| e.meta.actor.is_some())
-        .map(|e| e.len() as u64)
-        .sum();
-    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
-    let state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
-    assert_eq!(state["trainer"]["online_steps"].as_u64().unwrap(), stored);
+    let run = train_two_actors(&cfg, dir.path());
     // Rounds ran on their own thread, within the budget of one per 10 steps.
-    let updates = state["agent"]["updates"].as_u64().unwrap();
+    let updates = run.state["agent"]["updates"].as_u64().unwrap();
     assert!(
-        updates >= 1 && updates <= stored / 10,
-        "{updates} rounds, {stored} steps"
+        updates >= 1 && updates <= run.stored / 10,
+        "{updates} rounds, {} steps",
+        run.stored
     );
-    let metrics = expo_learner::metrics::read_lines(&dir.path().join("metrics.jsonl")).unwrap();
-    assert_eq!(metrics.len() as u64, na + nb);
-    assert!(metrics
+    assert!(run
+        .metrics
         .iter()
         .all(|m| m["acting_version"].as_u64() <= m["updates"].as_u64()));
 }
@@ -784,9 +784,7 @@ fn a_remote_actor_discards_an_episode_and_the_server_keeps_nothing_of_it() {
         .collect();
     assert!(!numbers.is_empty() && !numbers.contains(&0), "{numbers:?}");
     assert_eq!(numbers[0], 1, "the actor went on with its next episode");
-    let ckpt = expo_learner::checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
-    let state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).unwrap()).unwrap();
+    let state = checkpoint_state(dir.path());
     assert_eq!(state["trainer"]["discarded_episodes"].as_u64(), Some(1));
     let stored: u64 = episodes
         .iter()

@@ -992,10 +992,6 @@ impl OtfPolicy {
         self.version
     }
 
-    pub fn config(&self) -> &ExpoFtConfig {
-        &self.cfg
-    }
-
     /// The agent's RNG stream for acting (tests align two policies with it).
     pub fn rng_mut(&mut self) -> &mut ChaCha8Rng {
         &mut self.rng

@@ -329,11 +329,6 @@ impl<E: Env + 'static> Actor<E> {
         })
     }
 
-    /// The env behind the clamps, read-only.
-    pub fn env(&self) -> &E {
-        self.env.inner()
-    }
-
     /// One online episode: a decision every `C` steps, the device
     /// overriding steps while engaged, every executed step reported.
     pub fn run_episode(&mut self, link: &mut dyn Link) -> Result<EpisodeOutcome, LearnerError> {

@@ -40,7 +40,7 @@ use crate::actor::{
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
-use crate::updater::{lock, read, Plan, Sampling, Updater};
+use crate::updater::{lock, read, write, Plan, Sampling, Updater};
 use crate::{checkpoint, LearnerError, TrainConfig};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of
@@ -437,9 +437,7 @@ impl Trainer {
     }
 
     fn buffer_mut(&self) -> RwLockWriteGuard<'_, ReplayBuffer> {
-        self.buffer
-            .write()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+        write(&self.buffer)
     }
 
     fn wall(&self) -> f64 {
@@ -1029,10 +1027,7 @@ impl Trainer {
             LearnerError::Link(format!("actor {actor} sent a step outside an episode"))
         })?;
         if ep.id.is_none() {
-            let mut buffer = self
-                .buffer
-                .write()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let mut buffer = write(&self.buffer);
             let id = buffer.reserve_id();
             ep.writer = buffer.begin(ep.meta(actor, id))?;
             ep.id = Some(id);

@@ -145,14 +145,19 @@ fn error_code(m: &ServerMessage) -> Option<(ErrorCode, String, bool)> {
     }
 }
 
-fn run_actor(addr: SocketAddr, cfg: &TrainConfig, name: &str, seed: u64) -> (u64, RemoteLink) {
+/// Actor `name`'s link to the server at `addr`.
+fn connect(addr: SocketAddr, cfg: &TrainConfig, name: &str) -> RemoteLink {
     let opts = ActorOptions::new(
         &format!("ws://{addr}"),
         name,
         &fingerprint(cfg),
         cfg.agent.replan,
     );
-    let mut link = RemoteLink::connect(opts, 0).unwrap();
+    RemoteLink::connect(opts, 0).unwrap()
+}
+
+fn run_actor(addr: SocketAddr, cfg: &TrainConfig, name: &str, seed: u64) -> (u64, RemoteLink) {
+    let mut link = connect(addr, cfg, name);
     let mut actor = SimActor::sim(
         CubePick::new(cfg.task.clone()).unwrap(),
         cfg.human.clone(),
@@ -746,13 +751,7 @@ fn a_remote_actor_discards_an_episode_and_the_server_keeps_nothing_of_it() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny(60);
     let s = start(&cfg, dir.path(), |_| {});
-    let opts = ActorOptions::new(
-        &format!("ws://{}", s.addr),
-        "person",
-        &fingerprint(&cfg),
-        cfg.agent.replan,
-    );
-    let mut link = RemoteLink::connect(opts, 0).unwrap();
+    let mut link = connect(s.addr, &cfg, "person");
     // Tab at tick 6: the first chunk's 4 steps were sent (and made durable)
     // with the second decision, two more are unsent.
     let keys = Replay::parse("\n\n\n\n\n\n09\n").unwrap();

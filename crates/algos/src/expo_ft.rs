@@ -71,6 +71,15 @@ pub struct ExpoFtConfig {
     /// from the online data much faster with 8 (cube-pick seed 1: 27/30 at
     /// 5k online steps against 19/30 with one), for ~1 s more per round.
     pub base_steps: usize,
+    /// Temperature target in the edit's own units: `-D/2 + D ln(beta)`
+    /// (`D = C * A`), i.e. ALGORITHM.md's `-D/2` for the unscaled
+    /// `tanh(u)`, carried over by the same `-D ln(beta)` the log-prob
+    /// gets (the EXPO-FT code's `adjust_target_entropy`, on by default
+    /// there). `false` compares the scaled edit's entropy with `-D/2`
+    /// itself, which no edit can reach when `beta < 1 / (2 sqrt(e))`
+    /// (~0.30; its largest entropy, uniform on the box, is `D ln(2 beta)`),
+    /// so alpha only ever rises.
+    pub adjust_target_entropy: bool,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
     pub edit: TanhGaussianConfig,
@@ -99,6 +108,7 @@ impl Default for ExpoFtConfig {
             base_successful_only: false,
             base_demos_and_human: false,
             base_steps: 8,
+            adjust_target_entropy: true,
             critic: EnsembleConfig::default(),
             critic_encoder: ObsEncoderConfig::default(),
             edit: TanhGaussianConfig::default(),
@@ -110,6 +120,18 @@ impl Default for ExpoFtConfig {
 }
 
 impl ExpoFtConfig {
+    /// The temperature's entropy target for edits of `dim = C * A` values
+    /// (see [`ExpoFtConfig::adjust_target_entropy`]).
+    pub fn target_entropy(&self, dim: i64) -> f64 {
+        let dim = dim as f64;
+        let unscaled = -dim / 2.0;
+        if self.adjust_target_entropy {
+            unscaled + dim * self.edit_scale.ln()
+        } else {
+            unscaled
+        }
+    }
+
     pub fn validate(&self) -> Result<(), AgentError> {
         let bad = |m: String| Err(AgentError::Config(m));
         if self.replan == 0 {
@@ -596,7 +618,7 @@ impl ExpoFt {
         let loss = (&alpha * &log_prob - q).mean(Kind::Float);
         self.edit_opt.backward_step(&loss);
         let entropy = (-log_prob).detach();
-        let target_entropy = -(self.layout.chunk_dim(c) as f64) / 2.0;
+        let target_entropy = self.cfg.target_entropy(self.layout.chunk_dim(c));
         let alpha_loss = self.temperature.loss(&entropy, target_entropy)?;
         self.alpha_opt.backward_step(&alpha_loss);
         Ok((

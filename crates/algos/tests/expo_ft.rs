@@ -244,3 +244,51 @@ fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     );
     assert_eq!(x.chunk, y.chunk);
 }
+
+#[test]
+fn the_entropy_target_is_in_the_scaled_edits_units() {
+    // D = 40 (C = 8, A = 5), beta = 0.2: -20 + 40 ln 0.2 = -84.3775; the
+    // largest entropy of an edit on the [-0.2, 0.2]^40 box is 40 ln 0.4 =
+    // -36.65, above it; the unadjusted -20 lies above that maximum.
+    let cfg = ExpoFtConfig::default();
+    assert!((cfg.target_entropy(40) - (-84.377_516)).abs() < 1e-5);
+    let unadjusted = ExpoFtConfig {
+        adjust_target_entropy: false,
+        ..ExpoFtConfig::default()
+    };
+    assert_eq!(unadjusted.target_entropy(40), -20.0);
+    assert!(unadjusted.target_entropy(40) > 40.0 * (2.0 * 0.2f64).ln());
+    assert!(cfg.target_entropy(40) < 40.0 * (2.0 * 0.2f64).ln());
+}
+
+#[test]
+fn a_reachable_entropy_target_lowers_alpha_and_an_unreachable_one_raises_it() {
+    let _t = torch_lock();
+    let layout = Layout {
+        cameras: vec!["side".into()],
+        proprio_dim: 3,
+        action_dim: 2,
+    };
+    for adjust in [true, false] {
+        let cfg = ExpoFtConfig {
+            adjust_target_entropy: adjust,
+            ..tiny_config()
+        };
+        // D = C * A = 4: the fresh edit policy's entropy lies between the
+        // adjusted target (-2 + 4 ln 0.2 = -8.44) and the box's maximum
+        // (4 ln 0.4 = -3.67), which is below the unadjusted -2.
+        let entropy_max = 4.0 * (0.4f64).ln();
+        let mut agent = ExpoFt::new(cfg, layout.clone(), 0, Device::Cpu).unwrap();
+        let info = agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+        assert!(
+            info.edit_entropy < entropy_max && info.edit_entropy > -8.44,
+            "{}",
+            info.edit_entropy
+        );
+        if adjust {
+            assert!(info.alpha < 1.0, "alpha {} should fall", info.alpha);
+        } else {
+            assert!(info.alpha > 1.0, "alpha {} should rise", info.alpha);
+        }
+    }
+}

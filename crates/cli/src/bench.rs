@@ -24,6 +24,9 @@ pub enum Target {
     /// A gymnasium env through the bridge against the same env stepped in
     /// Python alone (`--gym-config`, e.g. crates/gym/examples/tiny.toml).
     Gym,
+    /// pi0.5: decision latency for N samples with the shared prefix cache
+    /// (and without), one LoRA training step (`--pi05-preset`, `--cuda`).
+    Pi05,
 }
 
 #[derive(Args)]
@@ -42,6 +45,27 @@ pub struct BenchArgs {
     /// Camera image side for the rendering run.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
+    /// pi0.5 size (`bench pi05`).
+    #[arg(long, value_enum, default_value = "tiny")]
+    pub pi05_preset: crate::bench_pi05::Pi05Preset,
+    /// Run `bench pi05` on CUDA device 0.
+    #[arg(long)]
+    pub cuda: bool,
+    /// bf16 weights (`bench pi05`).
+    #[arg(long)]
+    pub bf16: bool,
+    /// Samples per decision (`bench pi05`).
+    #[arg(long, default_value_t = 8)]
+    pub samples: i64,
+    /// Cameras (`bench pi05`; pi0.5 has three image slots).
+    #[arg(long, default_value_t = 3)]
+    pub cameras: usize,
+    /// Timed repetitions (`bench pi05`).
+    #[arg(long, default_value_t = 10)]
+    pub reps: usize,
+    /// A pi0.5 checkpoint to load first (`bench pi05`; random weights time the same).
+    #[arg(long)]
+    pub checkpoint: Option<std::path::PathBuf>,
 }
 
 fn bench_gym(args: &BenchArgs) -> Result<()> {
@@ -62,6 +86,15 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         Target::Serve => crate::bench_serve::bench_serve(),
         Target::Schedules => crate::bench_serve::bench_schedules(args.online_steps),
         Target::Gym => bench_gym(args),
+        Target::Pi05 => crate::bench_pi05::bench_pi05(&crate::bench_pi05::Pi05Bench {
+            preset: args.pi05_preset,
+            cuda: args.cuda,
+            bf16: args.bf16,
+            samples: args.samples,
+            cameras: args.cameras,
+            reps: args.reps,
+            checkpoint: args.checkpoint.clone(),
+        }),
     }
 }
 

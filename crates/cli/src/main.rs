@@ -1,6 +1,7 @@
 //! `expo-ft`: one binary, one subcommand per job.
 
 mod bench;
+mod bench_pi05;
 mod bench_serve;
 mod demos;
 mod media;

@@ -15,9 +15,11 @@
 pub mod config;
 pub mod load;
 pub mod model;
+pub mod norm;
+pub mod tokenizer;
 
 pub use config::{GemmaConfig, LoraConfig, Pi05Config, SiglipConfig};
-pub use model::{Pi05, Pi05Observation, PrefixCache};
+pub use model::{JointOutput, Pi05, Pi05Observation, PrefixCache};
 
 /// What can go wrong building, loading or running pi0.5.
 #[derive(Debug, thiserror::Error)]

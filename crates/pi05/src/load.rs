@@ -3,9 +3,12 @@
 //! Two layouts are read: openpi's PyTorch port (`model.safetensors` with
 //! keys such as `paligemma_with_expert.paligemma.model.language_model.
 //! layers.0.self_attn.q_proj.weight`, `action_in_proj.weight`) and
-//! LeRobot's `pi05` policy, the same keys under a `model.` prefix. Keys
-//! that the model does not use are skipped by name (`lm_head` of both
-//! Gemmas: pi0.5 decodes no text); any other key the model lacks, any
+//! LeRobot's `pi05` policy, the same keys under a `model.` prefix.
+//! PaliGemma's token embedding is tied to its output head, and a checkpoint
+//! written by `safetensors.torch.save_model` keeps it under the head's name
+//! (`paligemma_with_expert.paligemma.lm_head.weight`): it loads as the
+//! embedding then. Other keys that the model does not use are skipped by
+//! name (the expert's `lm_head`: pi0.5 decodes no text); any other key the model lacks, any
 //! weight the checkpoint lacks, and any shape that differs is an error that
 //! lists them all. Weights are converted to each variable's kind (a bf16
 //! checkpoint loads into a float32 model and back).
@@ -25,6 +28,12 @@ const LEROBOT_PREFIX: &str = "model.";
 fn unused(key: &str) -> bool {
     key.ends_with("lm_head.weight")
 }
+
+/// PaliGemma ties its token embedding to its output head, and
+/// `safetensors.torch.save_model` (openpi's converter) keeps one of the two:
+/// the head's name.
+const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const TIED_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 
 /// What a load did: the layout it recognised and the keys it skipped.
 #[derive(Clone, Debug, PartialEq)]
@@ -72,11 +81,22 @@ pub fn load_tensors(
     let mut found = BTreeMap::new();
     let mut unexpected = Vec::new();
     let mut skipped = Vec::new();
-    for (key, t) in tensors {
-        let name = match layout {
-            Layout::Lerobot => key.strip_prefix(LEROBOT_PREFIX).unwrap_or(&key).to_string(),
-            Layout::Openpi => key.clone(),
-        };
+    let renamed: Vec<(String, String, Tensor)> = tensors
+        .into_iter()
+        .map(|(key, t)| {
+            let name = match layout {
+                Layout::Lerobot => key.strip_prefix(LEROBOT_PREFIX).unwrap_or(&key).to_string(),
+                Layout::Openpi => key.clone(),
+            };
+            (key, name, t)
+        })
+        .collect();
+    let has_embed = renamed.iter().any(|(_, n, _)| n == EMBED);
+    for (key, name, t) in renamed {
+        if name == TIED_HEAD && !has_embed && vars.contains_key(EMBED) {
+            found.insert(EMBED.to_string(), t);
+            continue;
+        }
         if vars.contains_key(&name) {
             found.insert(name, t);
         } else if unused(&name) {

@@ -395,16 +395,16 @@ impl GemmaLayer {
         }
     }
 
-    /// The feed-forward half after attention: gated residual, norm,
+    /// The rest of the layer after the output projection: gated residual, norm,
     /// GeGLU (`down(gelu_tanh(gate(x)) * up(x))`), gated residual.
     fn finish(
         &self,
         x: &Tensor,
-        attn: &Tensor,
+        projected: &Tensor,
         gate: Option<&Tensor>,
         cond: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let x = gated_residual(x, &self.o.forward(attn), gate);
+        let x = gated_residual(x, projected, gate);
         let (y, gate) = self.ln_post.forward(&x, cond)?;
         let y = self
             .down
@@ -489,7 +489,7 @@ fn shared_layer(
     mask: &Tensor,
     rot: &(Tensor, Tensor),
     past: Option<&LayerKv>,
-) -> Result<(Vec<Tensor>, LayerKv)> {
+) -> Result<LayerOut> {
     let mut qs = Vec::new();
     let mut ks = Vec::new();
     let mut vs = Vec::new();
@@ -514,25 +514,57 @@ fn shared_layer(
     }
     let att = attend(&q, &k, &v, Some(mask));
     let mut out = Vec::with_capacity(streams.len());
+    let mut traces = Vec::with_capacity(streams.len());
     let mut start = 0;
     for (s, gate) in streams.iter().zip(&gates) {
         let len = s.hidden.size()[1];
         let layer = &s.gemma.layers[li];
         let a = att.narrow(1, start, len).to_kind(layer.o.w.kind());
-        out.push(layer.finish(&s.hidden, &a, gate.as_ref(), s.cond)?);
+        let projected = layer.o.forward(&a);
+        out.push(layer.finish(&s.hidden, &projected, gate.as_ref(), s.cond)?);
+        traces.push(AttentionTrace {
+            attention: a,
+            projected,
+        });
         start += len;
     }
-    Ok((out, LayerKv { k, v }))
+    Ok(LayerOut {
+        hidden: out,
+        kv: LayerKv { k, v },
+        traces,
+    })
 }
 
-/// Runs the streams through every layer; returns their final-normed
-/// outputs and every layer's keys and values.
+struct LayerOut {
+    hidden: Vec<Tensor>,
+    kv: LayerKv,
+    traces: Vec<AttentionTrace>,
+}
+
+/// One stream's attention in one layer: the attention output over its
+/// tokens (`[B, L_i, h * d]`, the output projection's input) and its
+/// output projection (`[B, L_i, W_i]`).
+pub struct AttentionTrace {
+    pub attention: Tensor,
+    pub projected: Tensor,
+}
+
+/// What a pass through the shared layers gives: per stream its
+/// final-normed output, per layer the keys and values and per layer and
+/// stream the attention.
+struct StackOut {
+    outputs: Vec<Tensor>,
+    kvs: Vec<LayerKv>,
+    traces: Vec<Vec<AttentionTrace>>,
+}
+
+/// Runs the streams through every layer.
 fn run_stack(
     streams: Vec<Stream>,
     mask: &Tensor,
     positions: &Tensor,
     past: Option<&[LayerKv]>,
-) -> Result<(Vec<Tensor>, Vec<LayerKv>)> {
+) -> Result<StackOut> {
     let first = streams
         .first()
         .ok_or_else(|| Pi05Error::Config("no tokens to run".into()))?;
@@ -542,18 +574,36 @@ fn run_stack(
     let mask = mask.to_kind(kind);
     let mut streams = streams;
     let mut kvs = Vec::with_capacity(depth);
+    let mut traces = Vec::with_capacity(depth);
     for li in 0..depth {
-        let (hidden, kv) = shared_layer(li, &streams, &mask, &rot, past.map(|p| &p[li]))?;
-        for (s, h) in streams.iter_mut().zip(hidden) {
+        let out = shared_layer(li, &streams, &mask, &rot, past.map(|p| &p[li]))?;
+        for (s, h) in streams.iter_mut().zip(out.hidden) {
             s.hidden = h;
         }
-        kvs.push(kv);
+        kvs.push(out.kv);
+        traces.push(out.traces);
     }
-    let outs = streams
+    let outputs = streams
         .iter()
         .map(|s| Ok(s.gemma.norm.forward(&s.hidden, s.cond)?.0))
         .collect::<Result<Vec<_>>>()?;
-    Ok((outs, kvs))
+    Ok(StackOut {
+        outputs,
+        kvs,
+        traces,
+    })
+}
+
+/// The training forward's results.
+pub struct JointOutput {
+    /// The VLM's final-normed prefix outputs `[B, P, W_vlm]`.
+    pub prefix: Tensor,
+    /// The expert's final-normed suffix outputs `[B, H, W_expert]`.
+    pub suffix: Tensor,
+    /// Every layer's keys and values over prefix + suffix.
+    pub kvs: Vec<LayerKv>,
+    /// Per layer: the prefix's and the suffix's attention.
+    pub attention: Vec<Vec<AttentionTrace>>,
 }
 
 /// Boolean `[B, Lq, Lk]` attention: token `i` sees token `j` when both are
@@ -862,6 +912,12 @@ impl Pi05 {
         Ok(b)
     }
 
+    /// SigLIP alone (after its final LayerNorm): `[B, 3, S, S]` ->
+    /// `[B, patches, W_vision]`.
+    pub fn vision_features(&self, images: &Tensor) -> Tensor {
+        self.vision.forward(images)
+    }
+
     /// SigLIP + projector: `[B, 3, S, S]` -> `[B, patches, W_vlm]`.
     pub fn embed_image(&self, images: &Tensor) -> Tensor {
         self.projector.forward(&self.vision.forward(images))
@@ -936,13 +992,8 @@ impl Pi05 {
     }
 
     /// The uncached forward of training: prefix and suffix through every
-    /// shared layer together. Returns the final-normed prefix and suffix
-    /// outputs and every layer's keys and values.
-    pub fn forward_joint(
-        &self,
-        prefix: &Prefix,
-        suffix: &Suffix,
-    ) -> Result<(Tensor, Tensor, Vec<LayerKv>)> {
+    /// shared layer together.
+    pub fn forward_joint(&self, prefix: &Prefix, suffix: &Suffix) -> Result<JointOutput> {
         let (b, h) = (prefix.embs.size()[0], self.cfg.action_horizon as i64);
         let dev = prefix.embs.device();
         let kind = self.compute_kind();
@@ -971,10 +1022,15 @@ impl Pi05 {
                 cond: Some(&suffix.cond),
             },
         ];
-        let (mut outs, kvs) = run_stack(streams, &mask, &positions, None)?;
-        let suffix_out = outs.pop().unwrap_or_default();
-        let prefix_out = outs.pop().unwrap_or_default();
-        Ok((prefix_out, suffix_out, kvs))
+        let mut out = run_stack(streams, &mask, &positions, None)?;
+        let suffix_out = out.outputs.pop().unwrap_or_default();
+        let prefix_out = out.outputs.pop().unwrap_or_default();
+        Ok(JointOutput {
+            prefix: prefix_out,
+            suffix: suffix_out,
+            kvs: out.kvs,
+            attention: out.traces,
+        })
     }
 
     fn velocity_from(&self, suffix_out: &Tensor) -> Tensor {
@@ -989,8 +1045,8 @@ impl Pi05 {
     /// The velocity `v(x_t, t)` by the uncached forward: `[B, H, A]`.
     pub fn velocity(&self, prefix: &Prefix, x_t: &Tensor, time: &Tensor) -> Result<Tensor> {
         let suffix = self.embed_suffix(x_t, time)?;
-        let (_, suffix_out, _) = self.forward_joint(prefix, &suffix)?;
-        Ok(self.velocity_from(&suffix_out))
+        let out = self.forward_joint(prefix, &suffix)?;
+        Ok(self.velocity_from(&out.suffix))
     }
 
     /// The flow-matching loss per element, `[B, H, A]`: with
@@ -1038,9 +1094,9 @@ impl Pi05 {
             hidden: prefix.embs.to_kind(self.compute_kind()),
             cond: None,
         }];
-        let (_, layers) = run_stack(streams, &mask, &positions, None)?;
+        let out = run_stack(streams, &mask, &positions, None)?;
         Ok(PrefixCache {
-            layers,
+            layers: out.kvs,
             pad_masks: prefix.pad_masks,
         })
     }
@@ -1079,8 +1135,8 @@ impl Pi05 {
             hidden: suffix.embs.to_kind(self.compute_kind()),
             cond: Some(&suffix.cond),
         }];
-        let (outs, _) = run_stack(streams, &mask, &positions, Some(&cache.layers))?;
-        Ok(self.velocity_from(&outs[0]))
+        let out = run_stack(streams, &mask, &positions, Some(&cache.layers))?;
+        Ok(self.velocity_from(&out.outputs[0]))
     }
 
     /// Euler integration of the velocity from `noise` (t = 1) to actions

@@ -98,12 +98,14 @@ fn the_prefix_never_attends_to_the_suffix() {
     let x1 = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu));
     let x2 = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu)) * 3.0;
     let t = Tensor::from_slice(&[0.3f32, 0.9]);
-    let (p1, s1, kv1) = m
+    let o1 = m
         .forward_joint(&prefix, &m.embed_suffix(&x1, &t).unwrap())
         .unwrap();
-    let (p2, s2, kv2) = m
+    let o2 = m
         .forward_joint(&prefix, &m.embed_suffix(&x2, &t).unwrap())
         .unwrap();
+    let (p1, s1, kv1) = (o1.prefix, o1.suffix, o1.kvs);
+    let (p2, s2, kv2) = (o2.prefix, o2.suffix, o2.kvs);
     // Other actions change the suffix's outputs but not one value of a
     // real prefix token (a padding token sees nothing, so its row of the
     // softmax is uniform over everything: garbage, as in the reference,
@@ -126,9 +128,10 @@ fn the_prefix_never_attends_to_the_suffix() {
     let mut obs2 = observation(&cfg);
     obs2.tokens = obs.tokens.shallow_clone();
     let prefix2 = m.embed_prefix(&obs2).unwrap();
-    let (_, s3, _) = m
+    let s3 = m
         .forward_joint(&prefix2, &m.embed_suffix(&x1, &t).unwrap())
-        .unwrap();
+        .unwrap()
+        .suffix;
     assert!(max_abs_diff(&s1, &s3) > 1e-3);
 }
 

@@ -167,7 +167,8 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
                 let t = 1.0 - k as f64 / cfg.num_steps as f64;
                 let time = Tensor::full([n], t, (Kind::Float, dev));
                 let v = model.velocity(&prefix, &x, &time)?;
-                x = x - v / cfg.num_steps as f64;
+                let next = &x - v / cfg.num_steps as f64;
+                x = next;
             }
             Ok(())
         })?;

@@ -210,13 +210,13 @@ impl Pi05Config {
                     "{name}: width, depth, mlp_dim and num_heads must be >= 1"
                 ));
             }
-            if g.num_kv_heads == 0 || g.num_heads % g.num_kv_heads != 0 {
+            if g.num_kv_heads == 0 || !g.num_heads.is_multiple_of(g.num_kv_heads) {
                 return bad(format!(
                     "{name}: num_heads ({}) must be a multiple of num_kv_heads ({})",
                     g.num_heads, g.num_kv_heads
                 ));
             }
-            if g.head_dim == 0 || g.head_dim % 2 != 0 {
+            if g.head_dim == 0 || !g.head_dim.is_multiple_of(2) {
                 return bad(format!(
                     "{name}: head_dim must be even for rotary positions, got {}",
                     g.head_dim
@@ -241,20 +241,20 @@ impl Pi05Config {
                 e.head_dim
             ));
         }
-        if e.width % 2 != 0 {
+        if !e.width.is_multiple_of(2) {
             return bad(format!(
                 "expert.width must be even (sine-cosine time embedding), got {}",
                 e.width
             ));
         }
         let s = &self.vision;
-        if s.patch_size == 0 || s.image_size % s.patch_size != 0 || s.image_size == 0 {
+        if s.patch_size == 0 || !s.image_size.is_multiple_of(s.patch_size) || s.image_size == 0 {
             return bad(format!(
                 "vision.image_size ({}) must be a positive multiple of vision.patch_size ({})",
                 s.image_size, s.patch_size
             ));
         }
-        if s.num_heads == 0 || s.width % s.num_heads != 0 {
+        if s.num_heads == 0 || !s.width.is_multiple_of(s.num_heads) {
             return bad(format!(
                 "vision.width ({}) must be a multiple of vision.num_heads ({})",
                 s.width, s.num_heads

@@ -20,6 +20,10 @@
 //! ([`crate::load`]). LoRA adapters live in a second var store under the
 //! same module path (`....q_proj.lora_a`, `....q_proj.lora_b`).
 
+// `x = x + y` on purpose: tch's `+=` adds in place, which breaks autograd
+// for a tensor an earlier op saved for its backward.
+#![allow(clippy::assign_op_pattern)]
+
 use tch::nn::{self, Path};
 use tch::{Device, Kind, Tensor};
 

@@ -163,7 +163,8 @@ fn the_cached_sampler_matches_the_reference() {
             let err =
                 (&v - &want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]);
             assert!(err < 1e-4, "step {k}: {err:.3e}");
-            x = x + v * -0.1f32 as f64;
+            let next = &x + v * -0.1f32 as f64;
+            x = next;
         }
         close(&g, "sample", &m.sample(&obs, g.get("noise")).unwrap());
     });

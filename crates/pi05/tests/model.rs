@@ -149,10 +149,10 @@ fn padding_is_invisible() {
     let mut other = observation(&cfg);
     other.images[0] = obs.images[0].shallow_clone();
     let img1 = obs.images[1].copy();
-    let _ = img1.get(1).copy_(&other.images[1].get(1));
+    img1.get(1).copy_(&other.images[1].get(1));
     other.images[1] = img1;
     let tokens = obs.tokens.copy();
-    let _ = tokens
+    tokens
         .get(1)
         .narrow(0, 8, 4)
         .copy_(&other.tokens.get(1).narrow(0, 8, 4));
@@ -198,7 +198,8 @@ fn cached_and_uncached_velocities_and_samples_agree() {
                 &Tensor::full([2], time as f64, (Kind::Float, Device::Cpu)),
             )
             .unwrap();
-        xt = xt + v * dt as f64;
+        let next = &xt + v * dt as f64;
+        xt = next;
         time += dt;
     }
     assert!(max_abs_diff(&sampled, &xt) < 1e-4);

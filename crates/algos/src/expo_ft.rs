@@ -15,6 +15,7 @@ use expo_nets::{
     FlowPolicy, ObsEncoder, ObsEncoderConfig, TanhGaussian, TanhGaussianConfig, Temperature,
     TemperatureConfig,
 };
+use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
 use expo_replay::{ChunkSpec, ChunkTransition};
 use rand::seq::index::sample as sample_indices;
 use rand::{RngCore, SeedableRng};
@@ -85,6 +86,9 @@ pub struct ExpoFtConfig {
     pub edit: TanhGaussianConfig,
     pub temperature: TemperatureConfig,
     pub base: FlowConfig,
+    /// pi0.5 as the base policy instead of the small flow policy (`base`
+    /// is then unused): a GPU setting (see configs/pi05-*.toml).
+    pub pi05: Option<Pi05PolicyConfig>,
     pub augment: AugmentConfig,
 }
 
@@ -114,6 +118,7 @@ impl Default for ExpoFtConfig {
             edit: TanhGaussianConfig::default(),
             temperature: TemperatureConfig::default(),
             base: FlowConfig::default(),
+            pi05: None,
             augment: AugmentConfig::default(),
         }
     }
@@ -156,7 +161,7 @@ impl ExpoFtConfig {
                 self.replan, self.horizon
             ));
         }
-        if self.base.horizon != self.horizon as i64 {
+        if self.pi05.is_none() && self.base.horizon != self.horizon as i64 {
             return bad(format!(
                 "base.horizon ({}) must equal horizon ({})",
                 self.base.horizon, self.horizon
@@ -290,6 +295,23 @@ impl ChunkBatch {
             base_actions: rows_to_tensor(&base, device),
         })
     }
+
+    /// The batch on `device` (the agent's; batches are assembled on the CPU).
+    pub fn to_device(&self, device: Device) -> ChunkBatch {
+        let obs = |o: &ObsTensors| ObsTensors {
+            images: o.images.iter().map(|i| i.to_device(device)).collect(),
+            proprio: o.proprio.to_device(device),
+        };
+        ChunkBatch {
+            obs: obs(&self.obs),
+            next_obs: obs(&self.next_obs),
+            actions: self.actions.to_device(device),
+            reward: self.reward.to_device(device),
+            discount: self.discount.to_device(device),
+            done: self.done.to_device(device),
+            base_actions: self.base_actions.to_device(device),
+        }
+    }
 }
 
 /// The critic: encoder + ensemble of Q heads on `(features, chunk)`.
@@ -338,20 +360,43 @@ impl Critic {
     }
 }
 
-struct Base {
-    policy: FlowPolicy,
+/// The base policy: the small flow policy (CPU, sims, tests) or pi0.5.
+/// (A few of these exist per agent: their size does not matter.)
+#[allow(clippy::large_enum_variant)]
+enum Base {
+    Flow(FlowPolicy),
+    Pi05(Pi05Policy),
 }
 
 impl Base {
+    /// Builds the base policy in `vs` (pi0.5: its weights under the
+    /// checkpoint's names at the root, its LoRA adapters under `lora`).
     fn new(vs: &VarStore, layout: &Layout, cfg: &ExpoFtConfig) -> Result<Self, AgentError> {
-        let policy = FlowPolicy::new(
-            vs.root() / "policy",
-            &layout.cameras,
-            layout.proprio_dim,
-            layout.action_dim,
-            &cfg.base,
-        )?;
-        Ok(Self { policy })
+        let Some(p) = &cfg.pi05 else {
+            let policy = FlowPolicy::new(
+                vs.root() / "policy",
+                &layout.cameras,
+                layout.proprio_dim,
+                layout.action_dim,
+                &cfg.base,
+            )?;
+            return Ok(Base::Flow(policy));
+        };
+        let mut p = p.clone();
+        p.model.num_steps = cfg.flow_steps;
+        let policy = Pi05Policy::new_in(
+            &p,
+            cfg.horizon,
+            layout.action_dim as usize,
+            layout.proprio_dim as usize,
+            &vs.root(),
+            &(vs.root() / PI05_ADAPTERS),
+        )
+        .map_err(pi05_error)?;
+        if p.bf16 {
+            expo_pi05::model::to_bfloat16(&pi05_weights(vs));
+        }
+        Ok(Base::Pi05(policy))
     }
 
     /// `n` chunks per observation, cut to the first `C` actions: `[B*n, C*A]`
@@ -364,10 +409,46 @@ impl Base {
         steps: usize,
         a: i64,
     ) -> Result<Tensor, AgentError> {
-        let features = self.policy.encode(&obs.images, &obs.proprio)?;
-        let chunks = self.policy.sample_n(&features, n, steps)?;
+        let chunks = match self {
+            Base::Flow(policy) => {
+                let features = policy.encode(&obs.images, &obs.proprio)?;
+                policy.sample_n(&features, n, steps)?
+            }
+            Base::Pi05(policy) => policy
+                .propose(&obs.images, &obs.proprio, n)
+                .map_err(pi05_error)?,
+        };
         Ok(chunks.narrow(1, 0, c as i64 * a))
     }
+
+    /// The flow-matching loss (scalar) of target chunks `[B, H*A]`.
+    fn loss(&self, obs: &ObsTensors, chunks: &Tensor) -> Result<Tensor, AgentError> {
+        match self {
+            Base::Flow(policy) => {
+                let features = policy.encode(&obs.images, &obs.proprio)?;
+                Ok(policy.loss_sampled(&features, chunks)?)
+            }
+            Base::Pi05(policy) => policy
+                .loss(&obs.images, &obs.proprio, chunks)
+                .map_err(pi05_error),
+        }
+    }
+}
+
+/// Where pi0.5's LoRA adapters sit in the base policy's var store.
+const PI05_ADAPTERS: &str = "lora";
+
+/// pi0.5's weights in a base var store, under the checkpoint's names.
+fn pi05_weights(vs: &VarStore) -> std::collections::HashMap<String, Tensor> {
+    let prefix = format!("{PI05_ADAPTERS}.");
+    vs.variables()
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with(&prefix))
+        .collect()
+}
+
+fn pi05_error(e: expo_pi05::Pi05Error) -> AgentError {
+    AgentError::Config(format!("pi0.5 base policy: {e}"))
 }
 
 /// What a minibatch is drawn for: the caller decides where it comes from
@@ -481,6 +562,10 @@ impl ExpoFt {
         let temperature = Temperature::new(alpha_vs.root() / "temperature", &cfg.temperature)?;
         let base_vs = VarStore::new(device);
         let base = Base::new(&base_vs, &layout, &cfg)?;
+        if let Some(path) = cfg.pi05.as_ref().and_then(|p| p.checkpoint.as_ref()) {
+            expo_pi05::load::load_checkpoint_into(&pi05_weights(&base_vs), path)
+                .map_err(pi05_error)?;
+        }
         let mut base_target_vs = VarStore::new(device);
         let base_target = Base::new(&base_target_vs, &layout, &cfg)?;
         base_target_vs.copy(&base_vs)?;
@@ -593,8 +678,7 @@ impl ExpoFt {
     /// Flow-matching step of the base policy on `obs` (augmented) and target
     /// chunks `[B, H*A]`; Polyak of its target copy.
     fn base_step(&mut self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
-        let features = self.base.policy.encode(&obs.images, &obs.proprio)?;
-        let loss = self.base.policy.loss_sampled(&features, chunks)?;
+        let loss = self.base.loss(obs, chunks)?;
         self.base_opt.backward_step(&loss);
         polyak_update(&self.base_target_vs, &self.base_vs, self.cfg.tau_base)?;
         Ok(loss.double_value(&[]))
@@ -641,7 +725,8 @@ impl ExpoFt {
         let mut sums = UpdateInfo::default();
         let mut last = None;
         for _ in 0..self.cfg.utd {
-            let batch = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Critic)?;
+            let batch = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Critic)?
+                .to_device(self.device);
             let (info, obs) = self.critic_step(&batch)?;
             sums.critic_loss += info.critic_loss;
             sums.q_mean += info.q_mean;
@@ -664,7 +749,8 @@ impl ExpoFt {
                 base_loss += if i == 0 && !own {
                     self.base_step(&obs, &batch.base_actions)?
                 } else {
-                    let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?;
+                    let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?
+                        .to_device(self.device);
                     let base_obs = b.obs.augmented(&self.cfg.augment);
                     self.base_step(&base_obs, &b.base_actions)?
                 };
@@ -683,12 +769,9 @@ impl ExpoFt {
     /// phase). Returns the loss.
     pub fn sft_step(&mut self, batch: &ChunkBatch) -> Result<f64, AgentError> {
         reseed_torch(&mut self.rng);
+        let batch = batch.to_device(self.device);
         let obs = batch.obs.augmented(&self.cfg.augment);
-        let features = self.base.policy.encode(&obs.images, &obs.proprio)?;
-        let loss = self
-            .base
-            .policy
-            .loss_sampled(&features, &batch.base_actions)?;
+        let loss = self.base.loss(&obs, &batch.base_actions)?;
         self.base_opt.backward_step(&loss);
         Ok(loss.double_value(&[]))
     }

@@ -193,7 +193,7 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
                 let _ = g.zero_();
             }
         }
-        let time = Pi05::sample_time(b, dev);
+        let time = expo_pi05::model::Pi05Net::sample_time(b, dev);
         let loss = model
             .loss(&obs_b, &actions, &Tensor::randn_like(&actions), &time)?
             .mean(Kind::Float);

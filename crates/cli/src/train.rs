@@ -95,7 +95,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let cfg = checkpoint::load_config(&dir)?;
     let mut env = expo_learner::task::make_env(&cfg)?;
     let layout = Layout::new(env.observation_spec(), env.action_spec());
-    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu)?;
+    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
     let state = checkpoint::load(&dir, &mut agent)?;
     let out = evaluate(&mut agent, &mut *env, args.trials, args.base_only)?;
     // Task progress is cube-pick's (read from the sim's state).

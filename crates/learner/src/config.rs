@@ -15,6 +15,8 @@ use crate::LearnerError;
 pub struct TrainConfig {
     /// Seeds networks, sampling, env episodes and the simulated human.
     pub seed: u64,
+    /// Where the networks live and learn: `"cpu"` or `"cuda"` (device 0).
+    pub device: ComputeDevice,
     pub task: CubePickConfig,
     pub demos: DemoConfig,
     pub sft: SftConfig,
@@ -28,6 +30,30 @@ pub struct TrainConfig {
     /// (`[task]` is then unused).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gym: Option<crate::task::GymTask>,
+}
+
+/// The learner's tensor device.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeDevice {
+    #[default]
+    Cpu,
+    Cuda,
+}
+
+impl ComputeDevice {
+    /// The libtorch device; CUDA must be there.
+    pub fn tch(self) -> Result<tch::Device, crate::LearnerError> {
+        match self {
+            ComputeDevice::Cpu => Ok(tch::Device::Cpu),
+            ComputeDevice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+            ComputeDevice::Cuda => Err(crate::LearnerError::Config(
+                "device = \"cuda\" but libtorch sees no CUDA device (a CPU build of libtorch, \
+                 or no GPU here)"
+                    .into(),
+            )),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -179,6 +205,29 @@ mod tests {
             TrainConfig::from_toml(text).unwrap(),
             TrainConfig::default()
         );
+    }
+
+    #[test]
+    fn the_pi05_presets_parse_with_the_papers_settings_and_read_back_equal() {
+        for text in [
+            include_str!("../../../configs/pi05-cube-pick.toml"),
+            include_str!("../../../configs/pi05-cube-pick-c4.toml"),
+        ] {
+            let cfg = TrainConfig::from_toml(text).unwrap();
+            assert_eq!(cfg.device, ComputeDevice::Cuda);
+            assert_eq!(cfg.task.image_size, 224);
+            let a = &cfg.agent;
+            assert_eq!(a.num_samples, 8);
+            assert!(a.replan == 8 || a.replan == 4);
+            assert_eq!(a.critic_encoder, expo_nets::ObsEncoderConfig::paper());
+            let p = a.pi05.as_ref().unwrap();
+            assert_eq!(p.model, expo_pi05::Pi05Config::pi05());
+            assert!(p.bf16);
+            assert_eq!(
+                TrainConfig::from_toml(&cfg.to_toml().unwrap()).unwrap(),
+                cfg
+            );
+        }
     }
 
     #[test]

@@ -317,7 +317,7 @@ impl Trainer {
         let eval_env = make_env(&cfg)?;
         let task = task_name(&cfg);
         let layout = Layout::new(eval_env.observation_spec(), eval_env.action_spec());
-        let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, Device::Cpu)?;
+        let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
         let header = StoreHeader::new(
             &task,
             eval_env.observation_spec().clone(),

@@ -11,11 +11,14 @@
 //! - [`tokenizer`]: the PaliGemma SentencePiece tokenizer and pi0.5's prompt
 //!   with the discretised state.
 //! - [`norm`]: `norm_stats.json` and quantile normalisation.
+//! - [`policy`]: pi0.5 as EXPO-FT's base policy: env observations and
+//!   actions to the model's inputs and back.
 
 pub mod config;
 pub mod load;
 pub mod model;
 pub mod norm;
+pub mod policy;
 pub mod tokenizer;
 
 pub use config::{GemmaConfig, LoraConfig, Pi05Config, SiglipConfig};
@@ -45,6 +48,8 @@ pub enum Pi05Error {
     },
     #[error("{path}: {reason}")]
     Parse { path: String, reason: String },
+    #[error(transparent)]
+    Tokenizer(#[from] tokenizer::TokenizerError),
     /// libtorch refused an operation whose inputs this crate had not validated.
     #[error(transparent)]
     Torch(#[from] tch::TchError),

@@ -13,7 +13,7 @@
 //! lists them all. Weights are converted to each variable's kind (a bf16
 //! checkpoint loads into a float32 model and back).
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 
 use tch::Tensor;
@@ -54,12 +54,19 @@ pub enum Layout {
 /// Reads a safetensors checkpoint into `model`'s weights (the adapters are
 /// left as they are: a base checkpoint has none).
 pub fn load_checkpoint(model: &mut Pi05, path: &Path) -> Result<LoadReport> {
+    load_checkpoint_into(&model.weights().variables(), path)
+}
+
+/// [`load_checkpoint`] into variables named as the checkpoint's keys
+/// (a [`crate::model::Pi05Net`] built in another store: pass its weights'
+/// variables, names relative to the path it was built under).
+pub fn load_checkpoint_into(vars: &HashMap<String, Tensor>, path: &Path) -> Result<LoadReport> {
     let shown = path.display().to_string();
     let tensors = Tensor::read_safetensors(path).map_err(|e| Pi05Error::Checkpoint {
         path: shown.clone(),
         problems: format!("not a readable safetensors file: {e}"),
     })?;
-    load_tensors(model, tensors, &shown)
+    load_tensors_into(vars, tensors, &shown)
 }
 
 /// [`load_checkpoint`] for tensors already in memory; `source` names them
@@ -69,7 +76,15 @@ pub fn load_tensors(
     tensors: Vec<(String, Tensor)>,
     source: &str,
 ) -> Result<LoadReport> {
-    let vars = model.weights().variables();
+    load_tensors_into(&model.weights().variables(), tensors, source)
+}
+
+/// [`load_tensors`] into variables named as the checkpoint's keys.
+pub fn load_tensors_into(
+    vars: &HashMap<String, Tensor>,
+    tensors: Vec<(String, Tensor)>,
+    source: &str,
+) -> Result<LoadReport> {
     let lerobot = tensors.iter().any(|(k, _)| {
         k.starts_with(LEROBOT_PREFIX) && vars.contains_key(&k[LEROBOT_PREFIX.len()..])
     });

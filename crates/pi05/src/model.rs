@@ -703,12 +703,12 @@ impl PrefixCache {
     }
 }
 
-/// pi0.5 with its weights (`weights()`: the checkpoint's var store) and its
-/// LoRA adapters (`adapters()`; empty without LoRA).
-pub struct Pi05 {
+/// pi0.5's networks, built under two var-store paths: the weights (named
+/// as in the PyTorch checkpoints) and the LoRA adapters. [`Pi05`] owns its
+/// two stores; a learner that keeps its base policy's variables in a store
+/// of its own builds a `Pi05Net` there ([`Pi05Net::new_in`]).
+pub struct Pi05Net {
     cfg: Pi05Config,
-    weights: nn::VarStore,
-    adapters: nn::VarStore,
     vision: Siglip,
     projector: Linear,
     embed_tokens: Tensor,
@@ -720,16 +720,100 @@ pub struct Pi05 {
     time_out: Linear,
 }
 
+/// pi0.5 with its weights (`weights()`: the checkpoint's var store) and its
+/// LoRA adapters (`adapters()`; empty without LoRA); the model's methods
+/// are [`Pi05Net`]'s.
+pub struct Pi05 {
+    net: Pi05Net,
+    weights: nn::VarStore,
+    adapters: nn::VarStore,
+}
+
+impl std::ops::Deref for Pi05 {
+    type Target = Pi05Net;
+
+    fn deref(&self) -> &Pi05Net {
+        &self.net
+    }
+}
+
 impl Pi05 {
-    /// A model with freshly drawn weights (load a checkpoint into
-    /// [`Pi05::weights_mut`] with [`crate::load`]).
+    /// A model with freshly drawn weights (load a checkpoint with
+    /// [`crate::load::load_checkpoint`]).
     pub fn new(cfg: Pi05Config, device: Device) -> Result<Self> {
-        cfg.validate()?;
         let weights = nn::VarStore::new(device);
         let adapters = nn::VarStore::new(device);
-        let (root, lroot) = (weights.root(), adapters.root());
-        let pwe = &root / "paligemma_with_expert";
-        let lpwe = &lroot / "paligemma_with_expert";
+        let net = Pi05Net::new_in(cfg, &weights.root(), &adapters.root())?;
+        Ok(Self {
+            net,
+            weights,
+            adapters,
+        })
+    }
+
+    /// The checkpoint's weights, named as in the PyTorch checkpoints.
+    pub fn weights(&self) -> &nn::VarStore {
+        &self.weights
+    }
+
+    pub fn weights_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.weights
+    }
+
+    /// The LoRA adapters (`lora_a`, `lora_b` under each adapted module).
+    pub fn adapters(&self) -> &nn::VarStore {
+        &self.adapters
+    }
+
+    pub fn adapters_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.adapters
+    }
+
+    /// Everything a finetuning step updates: the adapters and the weights
+    /// that are not frozen (with LoRA on both Gemmas and a frozen vision
+    /// tower: the adapters plus the action and time projections).
+    pub fn trainable_variables(&self) -> Vec<Tensor> {
+        let mut v = self.weights.trainable_variables();
+        v.extend(self.adapters.trainable_variables());
+        v
+    }
+
+    /// See [`to_bfloat16`].
+    pub fn to_bfloat16(&mut self) {
+        to_bfloat16(&self.weights.variables());
+    }
+}
+
+/// Casts pi0.5 weights (named as in the checkpoints) to bfloat16 except
+/// those openpi keeps in float32 (the patch and position embeddings and
+/// every RMSNorm); norms, softmax and the time embedding compute in float32
+/// either way.
+pub fn to_bfloat16(weights: &std::collections::HashMap<String, Tensor>) {
+    const KEEP_F32: [&str; 5] = [
+        "patch_embedding",
+        "position_embedding",
+        "input_layernorm",
+        "post_attention_layernorm",
+        "model.norm",
+    ];
+    for (name, t) in weights {
+        if !KEEP_F32.iter().any(|k| name.contains(k)) {
+            tch::no_grad(|| {
+                let mut t = t.shallow_clone();
+                t.set_data(&t.to_kind(Kind::BFloat16));
+            });
+        }
+    }
+}
+
+impl Pi05Net {
+    /// Builds the networks with freshly drawn weights under `weights` (the
+    /// checkpoint's names below it) and adapters under `adapters`.
+    pub fn new_in(cfg: Pi05Config, weights: &Path, adapters: &Path) -> Result<Self> {
+        cfg.validate()?;
+        let (root, lroot) = (weights, adapters);
+        let pwe = root / "paligemma_with_expert";
+        let lpwe = lroot / "paligemma_with_expert";
         let pg = &pwe / "paligemma" / "model";
         let vision_trainable = !cfg.freeze_vision;
         let vision = Siglip::new(
@@ -773,14 +857,12 @@ impl Pi05 {
             cfg.expert_lora.as_ref(),
         );
         let (a, we) = (cfg.action_dim, cfg.expert.width);
-        let action_in = Linear::new(&(&root / "action_in_proj"), (a, we), true, true);
-        let action_out = Linear::new(&(&root / "action_out_proj"), (we, a), true, true);
-        let time_in = Linear::new(&(&root / "time_mlp_in"), (we, we), true, true);
-        let time_out = Linear::new(&(&root / "time_mlp_out"), (we, we), true, true);
+        let action_in = Linear::new(&(root / "action_in_proj"), (a, we), true, true);
+        let action_out = Linear::new(&(root / "action_out_proj"), (we, a), true, true);
+        let time_in = Linear::new(&(root / "time_mlp_in"), (we, we), true, true);
+        let time_out = Linear::new(&(root / "time_mlp_out"), (we, we), true, true);
         Ok(Self {
             cfg,
-            weights,
-            adapters,
             vision,
             projector,
             embed_tokens,
@@ -795,54 +877,6 @@ impl Pi05 {
 
     pub fn config(&self) -> &Pi05Config {
         &self.cfg
-    }
-
-    /// The checkpoint's weights, named as in the PyTorch checkpoints.
-    pub fn weights(&self) -> &nn::VarStore {
-        &self.weights
-    }
-
-    pub fn weights_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.weights
-    }
-
-    /// The LoRA adapters (`lora_a`, `lora_b` under each adapted module).
-    pub fn adapters(&self) -> &nn::VarStore {
-        &self.adapters
-    }
-
-    pub fn adapters_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.adapters
-    }
-
-    /// Everything a finetuning step updates: the adapters and the weights
-    /// that are not frozen (with LoRA on both Gemmas and a frozen vision
-    /// tower: the adapters plus the action and time projections).
-    pub fn trainable_variables(&self) -> Vec<Tensor> {
-        let mut v = self.weights.trainable_variables();
-        v.extend(self.adapters.trainable_variables());
-        v
-    }
-
-    /// Casts every weight to bfloat16 except those openpi keeps in float32
-    /// (the patch and position embeddings and every RMSNorm); norms,
-    /// softmax and the time embedding compute in float32 either way.
-    pub fn to_bfloat16(&mut self) {
-        const KEEP_F32: [&str; 5] = [
-            "patch_embedding",
-            "position_embedding",
-            "input_layernorm",
-            "post_attention_layernorm",
-            "model.norm",
-        ];
-        for (name, t) in self.weights.variables() {
-            if !KEEP_F32.iter().any(|k| name.contains(k)) {
-                tch::no_grad(|| {
-                    let mut t = t;
-                    t.set_data(&t.to_kind(Kind::BFloat16));
-                });
-            }
-        }
     }
 
     fn compute_kind(&self) -> Kind {

@@ -51,13 +51,24 @@ impl Adam {
 
     /// Zeroes gradients, back-propagates `loss`, applies one update.
     pub fn backward_step(&mut self, loss: &Tensor) {
+        self.zero_grad();
+        loss.backward();
+        self.step();
+    }
+
+    /// Zeroes the variables' gradients (before a back-propagation that
+    /// [`Self::step`] then applies).
+    pub fn zero_grad(&mut self) {
         for (_, p) in &self.params {
             let mut g = p.grad();
             if g.defined() {
                 let _ = g.zero_();
             }
         }
-        loss.backward();
+    }
+
+    /// One update from the gradients the variables hold.
+    pub fn step(&mut self) {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);

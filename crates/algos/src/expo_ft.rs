@@ -421,15 +421,18 @@ impl Base {
         Ok(chunks.narrow(1, 0, c as i64 * a))
     }
 
-    /// The flow-matching loss (scalar) of target chunks `[B, H*A]`.
-    fn loss(&self, obs: &ObsTensors, chunks: &Tensor) -> Result<Tensor, AgentError> {
+    /// The flow-matching loss of target chunks `[B, H*A]`, back-propagated
+    /// (pi0.5 with gradient checkpointing when configured); returns it.
+    fn backward_loss(&self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
         match self {
             Base::Flow(policy) => {
                 let features = policy.encode(&obs.images, &obs.proprio)?;
-                Ok(policy.loss_sampled(&features, chunks)?)
+                let loss = policy.loss_sampled(&features, chunks)?;
+                loss.backward();
+                Ok(loss.double_value(&[]))
             }
             Base::Pi05(policy) => policy
-                .loss(&obs.images, &obs.proprio, chunks)
+                .backward_loss(&obs.images, &obs.proprio, chunks)
                 .map_err(pi05_error),
         }
     }
@@ -678,10 +681,11 @@ impl ExpoFt {
     /// Flow-matching step of the base policy on `obs` (augmented) and target
     /// chunks `[B, H*A]`; Polyak of its target copy.
     fn base_step(&mut self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
-        let loss = self.base.loss(obs, chunks)?;
-        self.base_opt.backward_step(&loss);
+        self.base_opt.zero_grad();
+        let loss = self.base.backward_loss(obs, chunks)?;
+        self.base_opt.step();
         polyak_update(&self.base_target_vs, &self.base_vs, self.cfg.tau_base)?;
-        Ok(loss.double_value(&[]))
+        Ok(loss)
     }
 
     /// Edit-policy step (maximise Q of edited base chunks with an entropy
@@ -771,9 +775,10 @@ impl ExpoFt {
         reseed_torch(&mut self.rng);
         let batch = batch.to_device(self.device);
         let obs = batch.obs.augmented(&self.cfg.augment);
-        let loss = self.base.loss(&obs, &batch.base_actions)?;
-        self.base_opt.backward_step(&loss);
-        Ok(loss.double_value(&[]))
+        self.base_opt.zero_grad();
+        let loss = self.base.backward_loss(&obs, &batch.base_actions)?;
+        self.base_opt.step();
+        Ok(loss)
     }
 
     /// After SFT: the base target starts equal to the finetuned base.

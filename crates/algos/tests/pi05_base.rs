@@ -23,6 +23,8 @@ fn pi05_model() -> Pi05Config {
     Pi05Config {
         vocab_size: 480, // the test tokenizer's
         max_token_len: 32,
+        // The base steps back-propagate layer by layer, as on a GPU.
+        gradient_checkpointing: true,
         ..Pi05Config::tiny()
     }
 }

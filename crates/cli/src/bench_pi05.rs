@@ -194,10 +194,7 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
             }
         }
         let time = expo_pi05::model::Pi05Net::sample_time(b, dev);
-        let loss = model
-            .loss(&obs_b, &actions, &Tensor::randn_like(&actions), &time)?
-            .mean(Kind::Float);
-        loss.backward();
+        model.loss_backward(&obs_b, &actions, &Tensor::randn_like(&actions), &time)?;
         tch::no_grad(|| {
             for v in &vars {
                 let g = v.grad();
@@ -209,7 +206,14 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
         });
         Ok(())
     })?;
-    println!("  LoRA training step, batch {b}:                {step_ms:>9.1} ms");
+    println!(
+        "  training step, batch {b} ({}gradient checkpointing): {step_ms:>9.1} ms",
+        if cfg.gradient_checkpointing {
+            ""
+        } else {
+            "no "
+        }
+    );
     println!(
         "  peak resident memory (host):               {:>9.0} MB",
         resident_mb()

@@ -105,9 +105,10 @@ impl LoraConfig {
     }
 }
 
-/// The whole model.
+/// The whole model. In TOML, fields left out keep [`Pi05Config::pi05`]'s
+/// values (a nested `vision`, `vlm` or `expert` table is given whole).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Pi05Config {
     pub vision: SiglipConfig,
     /// PaliGemma's language model (the prefix).
@@ -131,6 +132,16 @@ pub struct Pi05Config {
     pub expert_lora: Option<LoraConfig>,
     /// Keep the vision tower and projector fixed during finetuning.
     pub freeze_vision: bool,
+    /// Training keeps one hidden state per layer and recomputes each layer
+    /// during the backward pass (about a third more compute, activation
+    /// memory of one layer instead of all).
+    pub gradient_checkpointing: bool,
+}
+
+impl Default for Pi05Config {
+    fn default() -> Self {
+        Self::pi05()
+    }
 }
 
 impl Pi05Config {
@@ -158,6 +169,7 @@ impl Pi05Config {
                 zero_init_b: true,
             }),
             freeze_vision: true,
+            gradient_checkpointing: true,
         }
     }
 
@@ -198,6 +210,7 @@ impl Pi05Config {
             vlm_lora: None,
             expert_lora: None,
             freeze_vision: false,
+            gradient_checkpointing: false,
         }
     }
 

@@ -1113,6 +1113,123 @@ impl Pi05Net {
         Ok((target - v).square())
     }
 
+    /// The mean of [`Pi05Net::loss`], back-propagated into every variable
+    /// that needs a gradient (the gradients accumulate, as after
+    /// `loss.backward()`); returns the loss. With `gradient_checkpointing`
+    /// the forward keeps only each layer's input, and the backward
+    /// recomputes one layer at a time from it: the same gradients with the
+    /// activation memory of one layer.
+    pub fn loss_backward(
+        &self,
+        obs: &Pi05Observation,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &Tensor,
+    ) -> Result<f64> {
+        if !self.cfg.gradient_checkpointing {
+            let loss = self.loss(obs, actions, noise, time)?.mean(Kind::Float);
+            loss.backward();
+            return Ok(loss.double_value(&[]));
+        }
+        if noise.size() != actions.size() {
+            return Err(Pi05Error::Input {
+                what: "noise".into(),
+                expected: format!("the actions' shape {:?}", actions.size()),
+                got: format!("{:?}", noise.size()),
+            });
+        }
+        let t = time.view([-1, 1, 1]);
+        let x_t = &t * noise + (1.0 - &t) * actions;
+        let target = noise - actions;
+        let kind = self.compute_kind();
+        // Forward without a graph, keeping each layer's input.
+        let (prefix, suffix) = tch::no_grad(|| -> Result<(Prefix, Suffix)> {
+            Ok((self.embed_prefix(obs)?, self.embed_suffix(&x_t, time)?))
+        })?;
+        let (b, h) = (prefix.embs.size()[0], self.cfg.action_horizon as i64);
+        let dev = prefix.embs.device();
+        let pad = Tensor::cat(
+            &[
+                prefix.pad_masks.shallow_clone(),
+                Tensor::ones([b, h], (Kind::Bool, dev)),
+            ],
+            1,
+        );
+        let marks = Tensor::cat(
+            &[prefix.att_masks.shallow_clone(), self.suffix_marks(b, dev)],
+            1,
+        );
+        let mask = additive(&attention_2d(&pad, &marks)).to_kind(kind);
+        let positions = pad.to_kind(Kind::Int64).cumsum(1, Kind::Int64) - 1;
+        let rot = rope(&positions, self.cfg.vlm.head_dim as i64, kind);
+        // The time condition is one leaf for every layer; its gradient
+        // sums over them and flows into the time MLP at the end.
+        let cond = suffix.cond.detach().set_requires_grad(true);
+        let layer = |li: usize, h0: &Tensor, h1: &Tensor| {
+            let streams = [
+                Stream {
+                    gemma: &self.vlm,
+                    hidden: h0.shallow_clone(),
+                    cond: None,
+                },
+                Stream {
+                    gemma: &self.expert,
+                    hidden: h1.shallow_clone(),
+                    cond: Some(&cond),
+                },
+            ];
+            shared_layer(li, &streams, &mask, &rot, None).map(|o| o.hidden)
+        };
+        let depth = self.vlm.layers.len();
+        let mut inputs = Vec::with_capacity(depth);
+        let (mut h0, mut h1) = (prefix.embs.to_kind(kind), suffix.embs.to_kind(kind));
+        for li in 0..depth {
+            let out = tch::no_grad(|| layer(li, &h0, &h1))?;
+            inputs.push((h0, h1));
+            let mut it = out.into_iter();
+            h0 = it.next().unwrap_or_default();
+            h1 = it.next().unwrap_or_default();
+        }
+        // The head: final norm, velocity, loss.
+        let last = h1.detach().set_requires_grad(true);
+        let out = self.expert.norm.forward(&last, Some(&cond))?.0;
+        let loss = (target - self.velocity_from(&out))
+            .square()
+            .mean(Kind::Float);
+        loss.backward();
+        let mut g0: Option<Tensor> = None;
+        let mut g1 = last.grad();
+        // Each layer again, with a graph, from its kept input.
+        for li in (0..depth).rev() {
+            let (i0, i1) = &inputs[li];
+            let x0 = i0.detach().set_requires_grad(true);
+            let x1 = i1.detach().set_requires_grad(true);
+            let out = layer(li, &x0, &x1)?;
+            let mut surrogate = (&out[1] * &g1).sum(Kind::Float);
+            if let Some(g) = &g0 {
+                surrogate = surrogate + (&out[0] * g).sum(Kind::Float);
+            }
+            surrogate.backward();
+            g0 = Some(x0.grad()).filter(Tensor::defined);
+            g1 = x1.grad();
+        }
+        // The embeddings and the time MLP.
+        let prefix = self.embed_prefix(obs)?;
+        let suffix = self.embed_suffix(&x_t, time)?;
+        let mut surrogate = (suffix.embs.to_kind(kind) * &g1).sum(Kind::Float);
+        if let Some(g) = &g0 {
+            surrogate = surrogate + (prefix.embs.to_kind(kind) * g).sum(Kind::Float);
+        }
+        let g_cond = cond.grad();
+        if g_cond.defined() {
+            surrogate = surrogate + (&suffix.cond * g_cond).sum(Kind::Float);
+        }
+        if surrogate.requires_grad() {
+            surrogate.backward();
+        }
+        Ok(loss.double_value(&[]))
+    }
+
     /// Draws flow times for training, `t = Beta(1.5, 1) * 0.999 + 0.001`
     /// (`[B]`, from libtorch's generator: seed it with `tch::manual_seed`).
     pub fn sample_time(b: i64, device: Device) -> Tensor {

@@ -291,15 +291,38 @@ impl Pi05Policy {
     /// action dimension, padding included, as openpi averages it) of env
     /// chunks `[B, H * A_env]`, with fresh noise and times.
     pub fn loss(&self, images: &[Tensor], proprio: &Tensor, chunks: &Tensor) -> Result<Tensor> {
+        let (obs, actions, noise, time) = self.loss_inputs(images, proprio, chunks)?;
+        Ok(self
+            .net
+            .loss(&obs, &actions, &noise, &time)?
+            .mean(Kind::Float))
+    }
+
+    /// [`Pi05Policy::loss`] back-propagated into the trainable variables
+    /// (with gradient checkpointing when the model config asks for it);
+    /// returns the loss.
+    pub fn backward_loss(
+        &self,
+        images: &[Tensor],
+        proprio: &Tensor,
+        chunks: &Tensor,
+    ) -> Result<f64> {
+        let (obs, actions, noise, time) = self.loss_inputs(images, proprio, chunks)?;
+        self.net.loss_backward(&obs, &actions, &noise, &time)
+    }
+
+    fn loss_inputs(
+        &self,
+        images: &[Tensor],
+        proprio: &Tensor,
+        chunks: &Tensor,
+    ) -> Result<(Pi05Observation, Tensor, Tensor, Tensor)> {
         let obs = self.inputs(images, proprio)?;
         let actions = self.to_model_actions(chunks)?;
         let b = actions.size()[0];
         let time = Pi05Net::sample_time(b, actions.device());
         let noise = Tensor::randn_like(&actions);
-        Ok(self
-            .net
-            .loss(&obs, &actions, &noise, &time)?
-            .mean(Kind::Float))
+        Ok((obs, actions, noise, time))
     }
 }
 

@@ -472,3 +472,96 @@ fn bfloat16_weights_stay_close_to_float32() {
     assert!(rel < 0.1, "bf16 relative error {rel}");
     assert!(rel > 0.0, "bf16 must actually compute in bf16");
 }
+
+/// Every trainable variable's gradient by name (weights and adapters);
+/// `None` where the loss does not reach it (the VLM's last-layer prefix
+/// path and final norm: the loss reads only the suffix).
+fn gradients(m: &Pi05) -> std::collections::BTreeMap<String, Option<Tensor>> {
+    let ids: Vec<_> = m
+        .trainable_variables()
+        .iter()
+        .map(|t| t.data_ptr())
+        .collect();
+    m.weights()
+        .variables()
+        .into_iter()
+        .chain(m.adapters().variables())
+        .filter(|(_, t)| ids.contains(&t.data_ptr()))
+        .map(|(k, t)| {
+            let g = t.grad();
+            (k, g.defined().then(|| g.copy()))
+        })
+        .collect()
+}
+
+#[test]
+fn gradient_checkpointing_gives_the_same_loss_and_gradients() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    for lora in [false, true] {
+        let base = if lora {
+            lora_config()
+        } else {
+            Pi05Config::tiny()
+        };
+        let plain = model(base.clone());
+        let wp = dir.path().join("w.safetensors");
+        let ap = dir.path().join("a.safetensors");
+        // Non-zero adapters, so that their gradients are not trivially alike.
+        tch::no_grad(|| {
+            for (_, mut t) in plain.adapters().variables() {
+                let r = Tensor::randn_like(&t) * 0.1;
+                t.copy_(&r);
+            }
+        });
+        save_weights(&plain, &wp).unwrap();
+        save_adapters(&plain, &ap).unwrap();
+        let mut cfg = base.clone();
+        cfg.gradient_checkpointing = true;
+        let mut ckpt = Pi05::new(cfg, Device::Cpu).unwrap();
+        load_checkpoint(&mut ckpt, &wp).unwrap();
+        load_adapters(&mut ckpt, &ap).unwrap();
+        let obs = observation(&base);
+        let actions = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu));
+        let noise = Tensor::randn_like(&actions);
+        let t = Tensor::from_slice(&[0.3f32, 0.9]);
+        let l0 = plain.loss_backward(&obs, &actions, &noise, &t).unwrap();
+        let l1 = ckpt.loss_backward(&obs, &actions, &noise, &t).unwrap();
+        assert!((l0 - l1).abs() < 1e-6 * l0.abs().max(1.0), "{l0} {l1}");
+        let (g0, g1) = (gradients(&plain), gradients(&ckpt));
+        assert_eq!(g0.len(), g1.len());
+        let mut nonzero = 0;
+        for (k, a) in &g0 {
+            let (a, b) = match (a, &g1[k]) {
+                (Some(a), Some(b)) => (a, b),
+                (None, None) => continue,
+                _ => panic!("{k}: a gradient on one side only"),
+            };
+            let scale = a.abs().max().double_value(&[]);
+            if scale > 0.0 {
+                nonzero += 1;
+            }
+            let err = (a - b).abs().max().double_value(&[]);
+            assert!(
+                err <= 1e-4 * scale.max(1e-6),
+                "lora {lora} {k}: {err:e} of {scale:e}"
+            );
+        }
+        // Vision, projector, every Gemma layer but the VLM's last, the
+        // expert's adaRMS and the time MLP all got gradients (or their
+        // adapters did).
+        assert!(
+            nonzero as f64 > 0.75 * g0.len() as f64,
+            "{nonzero} of {}",
+            g0.len()
+        );
+        let reached = if lora {
+            "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.q_proj.lora_b"
+        } else {
+            "paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.weight"
+        };
+        for k in ["action_in_proj.weight", "time_mlp_in.weight", reached] {
+            assert!(g1.get(k).is_some_and(Option::is_some), "{k}");
+        }
+    }
+}

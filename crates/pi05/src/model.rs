@@ -620,6 +620,20 @@ fn attention_2d(pad: &Tensor, ar: &Tensor) -> Tensor {
     att.logical_and(&pad2)
 }
 
+/// The noisy actions `x_t = t * noise + (1 - t) * actions` and the velocity
+/// target `noise - actions` (`time: [B]`).
+fn flow_pair(actions: &Tensor, noise: &Tensor, time: &Tensor) -> Result<(Tensor, Tensor)> {
+    if noise.size() != actions.size() {
+        return Err(Pi05Error::Input {
+            what: "noise".into(),
+            expected: format!("the actions' shape {:?}", actions.size()),
+            got: format!("{:?}", noise.size()),
+        });
+    }
+    let t = time.view([-1, 1, 1]);
+    Ok((&t * noise + (1.0 - &t) * actions, noise - actions))
+}
+
 /// Boolean `[B, Lq, Lk]` -> additive `[B, 1, Lq, Lk]` float mask.
 fn additive(mask: &Tensor) -> Tensor {
     let zeros = Tensor::zeros_like(&mask.to_kind(Kind::Float));
@@ -1029,12 +1043,11 @@ impl Pi05Net {
         marks
     }
 
-    /// The uncached forward of training: prefix and suffix through every
-    /// shared layer together.
-    pub fn forward_joint(&self, prefix: &Prefix, suffix: &Suffix) -> Result<JointOutput> {
+    /// The additive mask `[B, 1, P + H, P + H]` and the positions
+    /// `[B, P + H]` of prefix and suffix together.
+    fn joint_mask(&self, prefix: &Prefix) -> (Tensor, Tensor) {
         let (b, h) = (prefix.embs.size()[0], self.cfg.action_horizon as i64);
         let dev = prefix.embs.device();
-        let kind = self.compute_kind();
         let pad = Tensor::cat(
             &[
                 prefix.pad_masks.shallow_clone(),
@@ -1048,6 +1061,14 @@ impl Pi05Net {
         );
         let mask = additive(&attention_2d(&pad, &marks));
         let positions = pad.to_kind(Kind::Int64).cumsum(1, Kind::Int64) - 1;
+        (mask, positions)
+    }
+
+    /// The uncached forward of training: prefix and suffix through every
+    /// shared layer together.
+    pub fn forward_joint(&self, prefix: &Prefix, suffix: &Suffix) -> Result<JointOutput> {
+        let kind = self.compute_kind();
+        let (mask, positions) = self.joint_mask(prefix);
         let streams = vec![
             Stream {
                 gemma: &self.vlm,
@@ -1098,16 +1119,7 @@ impl Pi05Net {
         noise: &Tensor,
         time: &Tensor,
     ) -> Result<Tensor> {
-        if noise.size() != actions.size() {
-            return Err(Pi05Error::Input {
-                what: "noise".into(),
-                expected: format!("the actions' shape {:?}", actions.size()),
-                got: format!("{:?}", noise.size()),
-            });
-        }
-        let t = time.view([-1, 1, 1]);
-        let x_t = &t * noise + (1.0 - &t) * actions;
-        let target = noise - actions;
+        let (x_t, target) = flow_pair(actions, noise, time)?;
         let prefix = self.embed_prefix(obs)?;
         let v = self.velocity(&prefix, &x_t, time)?;
         Ok((target - v).square())
@@ -1131,36 +1143,14 @@ impl Pi05Net {
             loss.backward();
             return Ok(loss.double_value(&[]));
         }
-        if noise.size() != actions.size() {
-            return Err(Pi05Error::Input {
-                what: "noise".into(),
-                expected: format!("the actions' shape {:?}", actions.size()),
-                got: format!("{:?}", noise.size()),
-            });
-        }
-        let t = time.view([-1, 1, 1]);
-        let x_t = &t * noise + (1.0 - &t) * actions;
-        let target = noise - actions;
+        let (x_t, target) = flow_pair(actions, noise, time)?;
         let kind = self.compute_kind();
         // Forward without a graph, keeping each layer's input.
         let (prefix, suffix) = tch::no_grad(|| -> Result<(Prefix, Suffix)> {
             Ok((self.embed_prefix(obs)?, self.embed_suffix(&x_t, time)?))
         })?;
-        let (b, h) = (prefix.embs.size()[0], self.cfg.action_horizon as i64);
-        let dev = prefix.embs.device();
-        let pad = Tensor::cat(
-            &[
-                prefix.pad_masks.shallow_clone(),
-                Tensor::ones([b, h], (Kind::Bool, dev)),
-            ],
-            1,
-        );
-        let marks = Tensor::cat(
-            &[prefix.att_masks.shallow_clone(), self.suffix_marks(b, dev)],
-            1,
-        );
-        let mask = additive(&attention_2d(&pad, &marks)).to_kind(kind);
-        let positions = pad.to_kind(Kind::Int64).cumsum(1, Kind::Int64) - 1;
+        let (mask, positions) = self.joint_mask(&prefix);
+        let mask = mask.to_kind(kind);
         let rot = rope(&positions, self.cfg.vlm.head_dim as i64, kind);
         // The time condition is one leaf for every layer; its gradient
         // sums over them and flows into the time MLP at the end.

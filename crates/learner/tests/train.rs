@@ -74,13 +74,48 @@ fn an_existing_run_is_not_overwritten_without_resume() {
 
 #[test]
 fn a_checkpoint_round_trip_is_bit_exact() {
+    assert_round_trip_is_bit_exact(tiny());
+}
+
+/// pi0.5 (tiny, random weights, the test tokenizer) as the base policy:
+/// the learner trains it and its checkpoint holds every weight and adapter.
+#[test]
+fn a_pi05_base_trains_and_its_checkpoint_round_trip_is_bit_exact() {
+    let mut cfg = tiny();
+    let mut model = expo_pi05::Pi05Config {
+        vocab_size: 480,
+        max_token_len: 32,
+        gradient_checkpointing: true,
+        freeze_vision: true,
+        ..expo_pi05::Pi05Config::tiny()
+    };
+    model.expert_lora = Some(expo_pi05::LoraConfig {
+        rank: 2,
+        alpha: 2.0,
+        zero_init_b: true,
+    });
+    cfg.agent.pi05 = Some(expo_pi05::policy::Pi05PolicyConfig {
+        model,
+        checkpoint: None,
+        tokenizer: Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../pi05/tests/data/tok/tiny_bpe.model"),
+        norm_stats: None,
+        prompt: "pick up the cube".into(),
+        image_slots: 3,
+        bf16: false,
+    });
+    assert_round_trip_is_bit_exact(cfg);
+}
+
+fn assert_round_trip_is_bit_exact(cfg0: TrainConfig) {
     let _torch = torch_lock();
     let dir = tempfile::tempdir().unwrap();
-    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    let mut t = Trainer::open(cfg0.clone(), dir.path(), false, false).unwrap();
     t.run(Limits { episodes: Some(2) }).unwrap();
+    assert!(t.updates() > 0, "no update round ran");
     let ckpt = checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
     let cfg = checkpoint::load_config(&ckpt).unwrap();
-    assert_eq!(cfg, tiny());
+    assert_eq!(cfg, cfg0);
     let env = CubePick::new(cfg.task.clone()).unwrap();
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     // Another seed: every weight differs until the checkpoint is loaded.

@@ -106,7 +106,9 @@ impl LoraConfig {
 }
 
 /// The whole model. In TOML, fields left out keep [`Pi05Config::pi05`]'s
-/// values (a nested `vision`, `vlm` or `expert` table is given whole).
+/// values (a nested `vision`, `vlm` or `expert` table is given whole),
+/// except the two LoRA tables: one left out means no LoRA on that Gemma
+/// (TOML has no "none" to write).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Pi05Config {
@@ -127,8 +129,10 @@ pub struct Pi05Config {
     /// Euler steps from noise (t = 1) to actions (t = 0).
     pub num_steps: usize,
     /// LoRA on the VLM (openpi: rank 16, alpha 16); `None` trains it fully.
+    #[serde(default)]
     pub vlm_lora: Option<LoraConfig>,
     /// LoRA on the expert (openpi: rank 32, alpha 32).
+    #[serde(default)]
     pub expert_lora: Option<LoraConfig>,
     /// Keep the vision tower and projector fixed during finetuning.
     pub freeze_vision: bool,

@@ -231,6 +231,17 @@ mod tests {
     }
 
     #[test]
+    fn cuda_without_a_gpu_is_an_error_that_says_so() {
+        assert_eq!(ComputeDevice::Cpu.tch().unwrap(), tch::Device::Cpu);
+        match ComputeDevice::Cuda.tch() {
+            Ok(d) => assert!(tch::Cuda::is_available() && d == tch::Device::Cuda(0)),
+            Err(e) => assert!(e.to_string().contains("no CUDA device"), "{e}"),
+        }
+        let err = TrainConfig::from_toml("device = \"tpu\"\n").unwrap_err();
+        assert!(err.to_string().contains("tpu"), "{err}");
+    }
+
+    #[test]
     fn a_saved_config_reads_back_equal() {
         let cfg = TrainConfig::default();
         assert_eq!(

@@ -241,18 +241,7 @@ fn pi05_prompts_match_openpi() {
         );
 
         let got = tok.tokenize_pi05(prompt, &state, max_len).unwrap();
-        let tokens: Vec<i64> = case["tokens"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_i64().unwrap())
-            .collect();
-        let mask: Vec<bool> = case["mask"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_bool().unwrap())
-            .collect();
+        let (tokens, mask) = expected_tokens(case);
         assert_eq!(got.tokens, tokens, "tokens of {prompt:?}");
         assert_eq!(got.mask, mask, "mask of {prompt:?}");
         assert_eq!(
@@ -265,6 +254,23 @@ fn pi05_prompts_match_openpi() {
     assert!(truncated_seen, "the golden data should truncate once");
 }
 
+/// A golden record's `tokens` and `mask`.
+fn expected_tokens(case: &Value) -> (Vec<i64>, Vec<bool>) {
+    let tokens = case["tokens"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    let mask = case["mask"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_bool().unwrap())
+        .collect();
+    (tokens, mask)
+}
+
 #[test]
 fn pi0_prompts_match_openpi() {
     let golden = golden();
@@ -273,18 +279,7 @@ fn pi0_prompts_match_openpi() {
         let prompt = string(&case["prompt"]);
         let max_len = case["max_len"].as_u64().unwrap() as usize;
         let got = tok.tokenize_pi0(prompt, max_len).unwrap();
-        let tokens: Vec<i64> = case["tokens"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_i64().unwrap())
-            .collect();
-        let mask: Vec<bool> = case["mask"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_bool().unwrap())
-            .collect();
+        let (tokens, mask) = expected_tokens(case);
         assert_eq!((got.tokens, got.mask), (tokens, mask), "{prompt:?}");
         assert_eq!(
             got.truncated,

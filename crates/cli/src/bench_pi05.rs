@@ -114,18 +114,9 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
         model.to_bfloat16();
     }
     let build_s = t0.elapsed().as_secs_f64();
-    let params: i64 = model
-        .weights()
-        .variables()
-        .values()
-        .map(|t| t.numel() as i64)
-        .sum();
-    let lora: i64 = model
-        .adapters()
-        .variables()
-        .values()
-        .map(|t| t.numel() as i64)
-        .sum();
+    let count =
+        |vs: &tch::nn::VarStore| -> i64 { vs.variables().values().map(|t| t.numel() as i64).sum() };
+    let (params, lora) = (count(model.weights()), count(model.adapters()));
     let (h, a, n) = (
         cfg.action_horizon as i64,
         cfg.action_dim as i64,

@@ -143,14 +143,6 @@ impl Pi05Policy {
         })
     }
 
-    pub fn net(&self) -> &Pi05Net {
-        &self.net
-    }
-
-    pub fn config(&self) -> &Pi05PolicyConfig {
-        &self.cfg
-    }
-
     /// The model's inputs for `images` (per camera `[B, 3, h, w]` in
     /// [0, 1]) and `proprio: [B, P]`.
     pub fn inputs(&self, images: &[Tensor], proprio: &Tensor) -> Result<Pi05Observation> {
@@ -289,18 +281,9 @@ impl Pi05Policy {
 
     /// The flow-matching loss (mean over batch, horizon and every model
     /// action dimension, padding included, as openpi averages it) of env
-    /// chunks `[B, H * A_env]`, with fresh noise and times.
-    pub fn loss(&self, images: &[Tensor], proprio: &Tensor, chunks: &Tensor) -> Result<Tensor> {
-        let (obs, actions, noise, time) = self.loss_inputs(images, proprio, chunks)?;
-        Ok(self
-            .net
-            .loss(&obs, &actions, &noise, &time)?
-            .mean(Kind::Float))
-    }
-
-    /// [`Pi05Policy::loss`] back-propagated into the trainable variables
-    /// (with gradient checkpointing when the model config asks for it);
-    /// returns the loss.
+    /// chunks `[B, H * A_env]`, with fresh noise and times, back-propagated
+    /// into the trainable variables (with gradient checkpointing when the
+    /// model config asks for it); returns the loss.
     pub fn backward_loss(
         &self,
         images: &[Tensor],

@@ -45,6 +45,16 @@ fn observation(cfg: &Pi05Config) -> Pi05Observation {
     }
 }
 
+/// Whether two models sample exactly the same actions for one observation
+/// batch and one noise.
+fn same_samples(a: &Pi05, b: &Pi05, cfg: &Pi05Config) -> bool {
+    let obs = observation(cfg);
+    let noise = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu));
+    a.sample(&obs, &noise)
+        .unwrap()
+        .equal(&b.sample(&obs, &noise).unwrap())
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
@@ -335,13 +345,7 @@ fn weights_and_adapters_round_trip_bit_exactly() {
             assert!(t.equal(&vb[&k]), "{k}");
         }
     }
-    let cfg = lora_config();
-    let obs = observation(&cfg);
-    let noise = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu));
-    assert!(a
-        .sample(&obs, &noise)
-        .unwrap()
-        .equal(&b.sample(&obs, &noise).unwrap()));
+    assert!(same_samples(&a, &b, &lora_config()));
 }
 
 #[test]
@@ -407,12 +411,7 @@ fn a_checkpoint_that_does_not_fit_names_every_problem() {
         .collect();
     let report = load_tensors(&mut target, lerobot, "lerobot").unwrap();
     assert_eq!(report.layout, expo_pi05::load::Layout::Lerobot);
-    let obs = observation(&Pi05Config::tiny());
-    let noise = Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu));
-    assert!(m
-        .sample(&obs, &noise)
-        .unwrap()
-        .equal(&target.sample(&obs, &noise).unwrap()));
+    assert!(same_samples(&m, &target, &Pi05Config::tiny()));
 }
 
 #[test]

@@ -111,5 +111,17 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         state.online_steps,
         out.mean_length,
     );
+    if !out.failed.is_empty() {
+        let list: Vec<String> = out
+            .failed
+            .iter()
+            .map(|(i, p)| format!("{i} ({p:.2})"))
+            .collect();
+        println!(
+            "failed trials (evaluation seed {} + index; best progress): {}",
+            expo_learner::train::EVAL_SEED_BASE,
+            list.join(", ")
+        );
+    }
     Ok(())
 }

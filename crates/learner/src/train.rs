@@ -66,6 +66,10 @@ pub struct EvalRecord {
     /// `sft` (base policy alone) or `expo-ft` (OTF with edits).
     pub policy: String,
     pub wall_s: f64,
+    /// Indices of the failed trials (see [`EvalOutcome::failed`]); absent
+    /// in runs from before it was recorded.
+    #[serde(default)]
+    pub failed: Vec<usize>,
 }
 
 /// The trainer's counters; checkpointed with the agent.
@@ -189,9 +193,13 @@ pub(crate) fn sample_batch(
 }
 
 /// What an evaluation measured.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct EvalOutcome {
     pub successes: usize,
+    /// The trials that failed, as (index, best task progress): trial `i`
+    /// uses evaluation seed `EVAL_SEED_BASE + i`, so a failure can be
+    /// replayed and looked at.
+    pub failed: Vec<(usize, f32)>,
     pub mean_length: f64,
     /// Mean over trials of the best task progress reached (0 far from the
     /// cube, 1 above it, 2 down at grasp height, 3 holding, 4 lifted): how
@@ -210,6 +218,7 @@ pub fn evaluate(
     let c = agent.config().replan;
     let a = env.action_spec().dim();
     let (mut successes, mut steps, mut progress) = (0, 0usize, 0.0f64);
+    let mut failed = Vec::new();
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
         let mut best = 0.0f32;
@@ -229,6 +238,9 @@ pub fn evaluate(
                 }
                 if t.terminated || t.truncated {
                     successes += usize::from(t.success);
+                    if !t.success {
+                        failed.push((i, best));
+                    }
                     progress += f64::from(best);
                     break 'episode;
                 }
@@ -238,6 +250,7 @@ pub fn evaluate(
     let n = trials.max(1) as f64;
     Ok(EvalOutcome {
         successes,
+        failed,
         mean_length: steps as f64 / n,
         mean_progress: progress / n,
     })
@@ -550,6 +563,7 @@ impl Trainer {
             mean_progress: out.mean_progress,
             policy: "sft".into(),
             wall_s: self.wall(),
+            failed: out.failed.iter().map(|(i, _)| *i).collect(),
         };
         self.say(format!(
             "SFT ({steps} steps, final loss {loss:.4}): {successes}/{} on evaluation",
@@ -827,6 +841,7 @@ impl Trainer {
             mean_progress: out.mean_progress,
             policy: "expo-ft".into(),
             wall_s: self.wall(),
+            failed: out.failed.iter().map(|(i, _)| *i).collect(),
         };
         self.record_eval(rec)?;
         Ok(successes == trials)

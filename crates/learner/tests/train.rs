@@ -209,6 +209,18 @@ fn sft_on_an_easy_task_measurably_improves_the_policy() {
         after.mean_progress
     );
     assert!(after.successes >= before.successes);
+    // Every failed trial is listed once, in order, with how far it got.
+    assert!(
+        !before.failed.is_empty(),
+        "the untrained policy never fails?"
+    );
+    assert_eq!(before.failed.len(), cfg.eval.trials - before.successes);
+    assert!(before.failed.windows(2).all(|w| w[0].0 < w[1].0));
+    assert!(before
+        .failed
+        .iter()
+        .all(|(i, p)| *i < cfg.eval.trials && (0.0..=4.0).contains(p)));
+    assert_eq!(after.failed.len(), cfg.eval.trials - after.successes);
 }
 
 #[test]

@@ -16,7 +16,7 @@ use expo_nets::{
     TemperatureConfig,
 };
 use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
-use expo_replay::{ChunkSpec, ChunkTransition};
+use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom};
 use rand::seq::index::sample as sample_indices;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -27,6 +27,34 @@ use tch::{Device, Kind, Tensor};
 use crate::adam::Adam;
 use crate::augment::{augment, AugmentConfig};
 use crate::AgentError;
+
+/// What the base policy imitates during the online phase.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BaseData {
+    /// Everything stored (demonstrations, policy and human steps alike).
+    All,
+    /// Successful episodes only; demonstrations count as successful. The
+    /// default: on cube-pick it took all three seeds to at least 29/30
+    /// within 10k online steps, against one seed of three with `all`
+    /// (README, results).
+    #[default]
+    Successful,
+    /// Demonstrations plus the human segments of online episodes
+    /// (HG-DAgger's imitation data).
+    DemosAndHuman,
+}
+
+impl BaseData {
+    /// The replay filter the base policy's batches are drawn with.
+    pub fn sample_from(self) -> SampleFrom {
+        match self {
+            BaseData::All => SampleFrom::All,
+            BaseData::Successful => SampleFrom::SuccessfulOnly,
+            BaseData::DemosAndHuman => SampleFrom::DemosAndHuman,
+        }
+    }
+}
 
 /// Every hyperparameter of the agent. Defaults are the paper's, with a small
 /// encoder for 64x64 images on a CPU.
@@ -57,16 +85,13 @@ pub struct ExpoFtConfig {
     /// Share of each critic batch drawn from demonstrations (RLPD-style);
     /// absent: uniform over all stored steps.
     pub demo_fraction: Option<f32>,
-    /// Train the base policy on successful episodes only (its own batch
-    /// each round, drawn for [`BatchPurpose::Base`]); else on the critic's
-    /// last minibatch, i.e. on everything stored.
-    pub base_successful_only: bool,
-    /// Train the base policy on demonstrations plus the human segments of
-    /// online episodes (HG-DAgger's imitation data; its own batch each
-    /// round); excludes `base_successful_only`.
-    pub base_demos_and_human: bool,
+    /// What the base policy imitates during the online phase: `successful`
+    /// (the default) or `demos-and-human` draw its own batch each round
+    /// ([`BatchPurpose::Base`]); `all` reuses the critic's last minibatch
+    /// for the first base step. See [`BaseData`].
+    pub base_data: BaseData,
     /// Base-policy (flow-matching) steps per update round; the first reuses
-    /// the critic's last minibatch unless `base_successful_only`, the others
+    /// the critic's last minibatch when `base_data = "all"`, the others
     /// draw their own. The paper takes one step (its pi0.5 starts from a
     /// strong prior); our small flow policy, finetuned from 10 demos, learns
     /// from the online data much faster with 8 (cube-pick seed 1: 27/30 at
@@ -109,8 +134,7 @@ impl Default for ExpoFtConfig {
             target_subsample: 2,
             flow_steps: 10,
             demo_fraction: None,
-            base_successful_only: false,
-            base_demos_and_human: false,
+            base_data: BaseData::Successful,
             base_steps: 8,
             adjust_target_entropy: true,
             critic: EnsembleConfig::default(),
@@ -141,13 +165,6 @@ impl ExpoFtConfig {
         let bad = |m: String| Err(AgentError::Config(m));
         if self.replan == 0 {
             return bad("replan (C) must be at least 1".into());
-        }
-        if self.base_successful_only && self.base_demos_and_human {
-            return bad(
-                "base_successful_only and base_demos_and_human both pick the base policy's \
-                 data: set one"
-                    .into(),
-            );
         }
         if self.base_steps == 0 {
             return bad(
@@ -455,7 +472,7 @@ fn pi05_error(e: expo_pi05::Pi05Error) -> AgentError {
 }
 
 /// What a minibatch is drawn for: the caller decides where it comes from
-/// (the trainer draws `Base` batches from successful episodes only).
+/// (the trainer draws `Base` batches with [`BaseData::sample_from`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BatchPurpose {
     Critic,
@@ -719,8 +736,8 @@ impl ExpoFt {
     /// One update round: `utd` critic minibatches, then on the last one a
     /// base step, an edit step and a temperature step. `sample` draws a
     /// minibatch of chunk transitions for a purpose, given the agent's RNG;
-    /// the base step asks for its own batch ([`BatchPurpose::Base`]) only
-    /// when `base_successful_only` is set.
+    /// the base steps ask for their own batches ([`BatchPurpose::Base`]),
+    /// all but the first when `base_data` is `all`.
     pub fn update<F>(&mut self, mut sample: F) -> Result<UpdateInfo, AgentError>
     where
         F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
@@ -749,8 +766,7 @@ impl ExpoFt {
         if let Some((batch, obs)) = last {
             let mut base_loss = 0.0;
             for i in 0..self.cfg.base_steps {
-                let own = self.cfg.base_successful_only || self.cfg.base_demos_and_human;
-                base_loss += if i == 0 && !own {
+                base_loss += if i == 0 && self.cfg.base_data == BaseData::All {
                     self.base_step(&obs, &batch.base_actions)?
                 } else {
                     let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?

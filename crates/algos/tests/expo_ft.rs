@@ -113,10 +113,6 @@ fn inconsistent_configs_are_refused_with_the_reason() {
         .to_string()
         .contains("target_subsample"));
     let mut cfg = tiny_config();
-    cfg.base_successful_only = true;
-    cfg.base_demos_and_human = true;
-    assert!(cfg.validate().unwrap_err().to_string().contains("set one"));
-    let mut cfg = tiny_config();
     cfg.base.horizon = 3;
     assert!(cfg
         .validate()
@@ -181,12 +177,11 @@ fn tiny_batch(n: usize) -> expo_algos::expo_ft::ChunkBatch {
 #[test]
 fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
     let _t = torch_lock();
-    use expo_algos::expo_ft::BatchPurpose;
-    for (successful_only, base_steps) in [(false, 1), (true, 1), (false, 3), (true, 3)] {
+    use expo_algos::expo_ft::{BaseData, BatchPurpose};
+    let cases = [BaseData::All, BaseData::Successful, BaseData::DemosAndHuman];
+    for (base_data, base_steps) in cases.into_iter().flat_map(|d| [(d, 1), (d, 3)]) {
         let mut cfg = tiny_config();
-        // The two ways to pick the base policy's own data behave alike here.
-        cfg.base_successful_only = successful_only && base_steps == 1;
-        cfg.base_demos_and_human = successful_only && base_steps == 3;
+        cfg.base_data = base_data;
         cfg.base_steps = base_steps;
         let layout = Layout {
             cameras: vec!["side".into()],
@@ -203,8 +198,8 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
             .unwrap();
         let base_batches = asked.iter().filter(|p| **p == BatchPurpose::Base).count();
         // On all data the first base step reuses the critic's last minibatch.
-        let own = base_steps - usize::from(!successful_only);
-        assert_eq!(base_batches, own, "{successful_only} {base_steps}");
+        let own = base_steps - usize::from(base_data == BaseData::All);
+        assert_eq!(base_batches, own, "{base_data:?} {base_steps}");
         assert_eq!(asked.len(), 2 + base_batches, "utd = 2 critic batches");
         assert!(info.critic_loss.is_finite() && info.base_loss > 0.0);
     }

@@ -54,13 +54,7 @@ impl Sampling {
             spec: cfg.agent.chunk_spec(),
             cameras,
             demo_fraction: cfg.agent.demo_fraction,
-            base_from: if cfg.agent.base_successful_only {
-                SampleFrom::SuccessfulOnly
-            } else if cfg.agent.base_demos_and_human {
-                SampleFrom::DemosAndHuman
-            } else {
-                SampleFrom::All
-            },
+            base_from: cfg.agent.base_data.sample_from(),
         }
     }
 

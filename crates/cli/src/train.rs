@@ -50,14 +50,18 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     println!("run:            {}", args.out.display());
     println!("SFT policy:     {}", fmt(&s.sft));
     println!("latest eval:    {}", fmt(&s.last));
+    let hz = trainer.control_hz();
+    let at = |steps: u64| {
+        format!(
+            "{steps} online steps ({:.1} robot minutes at {hz} Hz)",
+            steps as f64 / f64::from(hz) / 60.0
+        )
+    };
+    if let Some(b) = &s.best {
+        println!("best eval:      {} at {}", fmt(&s.best), at(b.online_steps));
+    }
     match s.first_perfect_at {
-        Some(steps) => {
-            let hz = trainer.control_hz();
-            println!(
-                "first perfect:  {steps} online steps ({:.1} robot minutes at {hz} Hz)",
-                steps as f64 / f64::from(hz) / 60.0
-            )
-        }
+        Some(steps) => println!("first perfect:  {}", at(steps)),
         None => println!("first perfect:  not reached"),
     }
     println!(

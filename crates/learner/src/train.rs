@@ -98,6 +98,8 @@ pub struct TrainerState {
 pub struct TrainSummary {
     pub sft: Option<EvalRecord>,
     pub last: Option<EvalRecord>,
+    /// The first online evaluation with the most successes.
+    pub best: Option<EvalRecord>,
     /// Online steps at the first evaluation with every trial a success.
     pub first_perfect_at: Option<u64>,
     pub online_steps: u64,
@@ -852,6 +854,14 @@ impl Trainer {
         TrainSummary {
             sft: evals.iter().find(|e| e.policy == "sft").cloned(),
             last: evals.iter().rev().find(|e| e.policy == "expo-ft").cloned(),
+            best: evals
+                .iter()
+                .filter(|e| e.policy == "expo-ft")
+                .fold(None, |best: Option<&EvalRecord>, e| match best {
+                    Some(b) if b.successes >= e.successes => Some(b),
+                    _ => Some(e),
+                })
+                .cloned(),
             first_perfect_at: evals
                 .iter()
                 .find(|e| e.policy == "expo-ft" && e.successes == e.trials)

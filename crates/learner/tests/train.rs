@@ -234,6 +234,22 @@ fn the_asynchronous_schedule_updates_beside_acting_within_its_budget() {
     let mut t = Trainer::open(cfg.clone(), dir.path(), false, false).unwrap();
     let summary = t.run(Limits::default()).unwrap();
     assert!(summary.online_steps >= 240);
+    // The summary's best is the first online evaluation with the most
+    // successes.
+    let evals = read_lines(&dir.path().join("evals.jsonl")).unwrap();
+    let online: Vec<_> = evals.iter().filter(|e| e["policy"] == "expo-ft").collect();
+    assert!(online.len() >= 2, "evaluations at 120 and 240 steps");
+    let most = online
+        .iter()
+        .map(|e| e["successes"].as_u64().unwrap())
+        .max();
+    let first = online
+        .iter()
+        .find(|e| e["successes"].as_u64() == most)
+        .unwrap();
+    let best = summary.best.as_ref().unwrap();
+    assert_eq!(Some(best.successes as u64), most);
+    assert_eq!(Some(best.online_steps), first["online_steps"].as_u64());
     let updates = t.updates();
     // Rate-capped: never more than one round per 8 recorded steps.
     assert!(updates >= 1, "the update thread ran no round");

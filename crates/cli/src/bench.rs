@@ -234,8 +234,8 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     println!("  batch assembly (64 chunk transitions -> tensors): {assemble:>8.1} ms");
     println!("  SFT step (flow-matching, batch 64):               {sft:>8.1} ms");
     println!(
-        "  update round (UTD {}: critic x{} + base + edit + alpha): {round:>8.1} ms",
-        agent_cfg.utd, agent_cfg.utd
+        "  update round (UTD {}: critic x{} + base x{} + edit + alpha): {round:>8.1} ms",
+        agent_cfg.utd, agent_cfg.utd, agent_cfg.base_steps
     );
     println!(
         "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",

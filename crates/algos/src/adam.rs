@@ -73,22 +73,25 @@ impl Adam {
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2 = 1.0 - self.beta2.powi(t);
+        // p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps), in seven passes over
+        // each tensor: m and v move by `lerp_` (b m + (1-b) g is a lerp of
+        // m towards g), and the step is one `addcdiv_` by a denominator that
+        // carries the step size and sign: d = -(bc1/lr) (sqrt(v)/sqrt(bc2) + eps).
+        let scale = -bc1 / self.lr;
         tch::no_grad(|| {
             for (k, (_, p)) in self.params.iter().enumerate() {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                let _ = self.m[k]
-                    .g_mul_scalar_(self.beta1)
-                    .g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = self.v[k]
-                    .g_mul_scalar_(self.beta2)
-                    .g_add_(&(&g * &g * (1.0 - self.beta2)));
-                let denom = (&self.v[k] / bc2).sqrt() + self.eps;
-                let update = &self.m[k] / denom * (self.lr / bc1);
+                let _ = self.m[k].lerp_(&g, 1.0 - self.beta1);
+                let _ = self.v[k].lerp_(&g.square(), 1.0 - self.beta2);
+                let mut d = self.v[k].sqrt();
+                let _ = d
+                    .g_mul_scalar_(scale / bc2.sqrt())
+                    .g_add_scalar_(scale * self.eps);
                 let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&update);
+                let _ = p.addcdiv_(&self.m[k], &d);
             }
         });
     }

@@ -61,22 +61,40 @@ pub fn augment(images: &Tensor, cfg: &AugmentConfig) -> Tensor {
         .to_device(device);
     let grid = Tensor::affine_grid_generator(&theta, size.as_slice(), false);
     let mut x = images.grid_sampler(&grid, 0, 1, false);
+    if cfg.brightness == 0.0 && cfg.contrast == 0.0 && cfg.saturation == 0.0 {
+        return x;
+    }
 
-    // Colour jitter.
+    // Colour jitter: brightness b, contrast c and saturation s compose into
+    // one affine map per image, x -> A x + o with A = c b (s I + (1-s) 1 w^T)
+    // (w: the grey weights) and o = (1-c) b m, m the mean grey level of the
+    // image: one reduction, one batched 3x3 matmul and a clamp, instead of a
+    // dozen full-image passes (the same values up to float rounding:
+    // `colour_jitter_reference` below is the step-by-step form).
     let to = |t: Tensor| t.to_device(device);
-    x *= to(uniform(b, 1.0 - cfg.brightness, 1.0 + cfg.brightness));
-    let gray = |t: &Tensor| {
-        let w = Tensor::from_slice(&[0.299f32, 0.587, 0.114])
-            .view([1, 3, 1, 1])
-            .to_device(device);
-        (t * w).sum_dim_intlist([1].as_slice(), true, Kind::Float)
-    };
-    let mean = gray(&x).mean_dim([1, 2, 3].as_slice(), true, Kind::Float);
-    x = (&x - &mean) * to(uniform(b, 1.0 - cfg.contrast, 1.0 + cfg.contrast)) + &mean;
-    let g = gray(&x);
-    x = &g + (&x - &g) * to(uniform(b, 1.0 - cfg.saturation, 1.0 + cfg.saturation));
-    x.clamp(0.0, 1.0)
+    let bright = to(uniform(b, 1.0 - cfg.brightness, 1.0 + cfg.brightness)).view([b, 1, 1]);
+    let contrast = to(uniform(b, 1.0 - cfg.contrast, 1.0 + cfg.contrast)).view([b, 1, 1]);
+    let sat = to(uniform(b, 1.0 - cfg.saturation, 1.0 + cfg.saturation)).view([b, 1, 1]);
+    let w = to(Tensor::from_slice(&GREY).view([1, 1, 3]));
+    let (h, wd) = (size[2], size[3]);
+    let flat = x.view([b, 3, h * wd]);
+    let mean_grey = (flat
+        .mean_dim([2].as_slice(), false, Kind::Float)
+        .view([b, 1, 3])
+        * &w)
+        .sum_dim_intlist([2].as_slice(), true, Kind::Float);
+    let eye = to(Tensor::eye(3, (Kind::Float, tch::Device::Cpu))).unsqueeze(0);
+    let m: Tensor = &eye * &sat + (1.0 - &sat) * w.expand([b, 3, 3], false);
+    let a: Tensor = m * (&contrast * &bright);
+    let offset: Tensor = (1.0 - &contrast) * &bright * mean_grey;
+    let mut y: Tensor = a.bmm(&flat) + offset;
+    let _ = y.clamp_(0.0, 1.0);
+    x = y.view([b, 3, h, wd]);
+    x
 }
+
+/// Luma weights of the grey level that contrast and saturation use.
+const GREY: [f32; 3] = [0.299, 0.587, 0.114];
 
 #[cfg(test)]
 mod tests {
@@ -132,6 +150,55 @@ mod tests {
             );
             assert!((0.9 - 1e-5..=1.1 + 1e-5).contains(&lo), "factor {lo}");
         }
+    }
+
+    /// The colour jitter step by step (brightness, then contrast about the
+    /// mean grey level, then saturation about each pixel's grey level), with
+    /// the factors drawn in the same order as [`augment`] draws them.
+    fn colour_jitter_reference(x: &Tensor, cfg: &AugmentConfig) -> Tensor {
+        let b = x.size()[0];
+        let grey = |t: &Tensor| {
+            let w = Tensor::from_slice(&GREY).view([1, 3, 1, 1]);
+            (t * w).sum_dim_intlist([1].as_slice(), true, Kind::Float)
+        };
+        let x = x * uniform(b, 1.0 - cfg.brightness, 1.0 + cfg.brightness);
+        let mean = grey(&x).mean_dim([1, 2, 3].as_slice(), true, Kind::Float);
+        let x = (&x - &mean) * uniform(b, 1.0 - cfg.contrast, 1.0 + cfg.contrast) + &mean;
+        let g = grey(&x);
+        let x = &g + (&x - &g) * uniform(b, 1.0 - cfg.saturation, 1.0 + cfg.saturation);
+        x.clamp(0.0, 1.0)
+    }
+
+    #[test]
+    fn the_fused_colour_jitter_is_the_step_by_step_one() {
+        let x = images();
+        let cfg = AugmentConfig {
+            crop: 1.0,
+            rotation_deg: 0.0,
+            brightness: 0.3,
+            contrast: 0.3,
+            saturation: 0.3,
+            ..AugmentConfig::default()
+        };
+        // Identity geometry: the resampling leaves x as it is (to 1e-6).
+        tch::manual_seed(9);
+        let geometry_only = AugmentConfig {
+            brightness: 0.0,
+            contrast: 0.0,
+            saturation: 0.0,
+            ..cfg.clone()
+        };
+        let _ = augment(&x, &geometry_only);
+        let want = colour_jitter_reference(&x, &cfg);
+        tch::manual_seed(9);
+        let got = augment(&x, &cfg);
+        assert!(
+            max_abs(&(&got - &want)) < 1e-5,
+            "{}",
+            max_abs(&(got - want))
+        );
+        // The jitter did something.
+        assert!(max_abs(&(want - &x)) > 1e-2);
     }
 
     #[test]

@@ -76,8 +76,10 @@ pub struct ExpoFtConfig {
     pub utd: usize,
     pub batch_size: usize,
     pub lr: f64,
+    /// Polyak rate of the target Q heads. (The paper's base-policy target,
+    /// `tau_pi = 1e-3`, is not kept: the authors' code updates one but
+    /// never reads it; every proposal comes from the online base.)
     pub tau_critic: f64,
-    pub tau_base: f64,
     /// Target-ensemble members whose minimum scores candidates and backs up values.
     pub target_subsample: usize,
     /// Euler steps of base-policy sampling.
@@ -100,11 +102,13 @@ pub struct ExpoFtConfig {
     /// Temperature target in the edit's own units: `-D/2 + D ln(beta)`
     /// (`D = C * A`), i.e. ALGORITHM.md's `-D/2` for the unscaled
     /// `tanh(u)`, carried over by the same `-D ln(beta)` the log-prob
-    /// gets (the EXPO-FT code's `adjust_target_entropy`, on by default
-    /// there). `false` compares the scaled edit's entropy with `-D/2`
-    /// itself, which no edit can reach when `beta < 1 / (2 sqrt(e))`
-    /// (~0.30; its largest entropy, uniform on the box, is `D ln(2 beta)`),
-    /// so alpha only ever rises.
+    /// gets (the EXPO-FT code's `adjust_target_entropy` flag, which
+    /// defaults to off there). `false`, the authors' default, compares the
+    /// scaled edit's entropy with `-D/2` itself, which no edit can reach
+    /// when `beta < 1 / (2 sqrt(e))` (~0.30; its largest entropy, uniform
+    /// on the box, is `D ln(2 beta)`), so alpha only ever rises. With one
+    /// temperature step per round at lr 3e-4 alpha stays within ~10% of 1
+    /// over a run either way (docs/algorithm.md).
     pub adjust_target_entropy: bool,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
@@ -130,7 +134,6 @@ impl Default for ExpoFtConfig {
             batch_size: 64,
             lr: 3e-4,
             tau_critic: 5e-3,
-            tau_base: 1e-3,
             target_subsample: 2,
             flow_steps: 10,
             demo_fraction: None,
@@ -201,10 +204,11 @@ impl ExpoFtConfig {
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
             return bad(format!("gamma must be in (0, 1], got {}", self.gamma));
         }
-        for (name, v) in [("tau_critic", self.tau_critic), ("tau_base", self.tau_base)] {
-            if !(v > 0.0 && v <= 1.0) {
-                return bad(format!("{name} must be in (0, 1], got {v}"));
-            }
+        if !(self.tau_critic > 0.0 && self.tau_critic <= 1.0) {
+            return bad(format!(
+                "tau_critic must be in (0, 1], got {}",
+                self.tau_critic
+            ));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad(format!("lr must be > 0, got {}", self.lr));
@@ -331,50 +335,69 @@ impl ChunkBatch {
     }
 }
 
-/// The critic: encoder + ensemble of Q heads on `(features, chunk)`.
+/// The critic: an image + proprio encoder and an ensemble of Q heads on
+/// `(features, chunk)`. The encoder and the heads live in var stores of
+/// their own: the target critic is a Polyak copy of the heads alone, and
+/// every state (`s`, `s'`, acting) is encoded by the one online encoder,
+/// under stop-gradient except in the critic loss (as the authors' code,
+/// and DrQ-v2, do).
 struct Critic {
     encoder: ObsEncoder,
     q: EnsembleMlp,
 }
 
 impl Critic {
-    fn new(vs: &VarStore, layout: &Layout, cfg: &ExpoFtConfig) -> Result<Self, AgentError> {
-        let root = vs.root();
+    fn new(
+        encoder_vs: &VarStore,
+        q_vs: &VarStore,
+        layout: &Layout,
+        cfg: &ExpoFtConfig,
+    ) -> Result<Self, AgentError> {
         let encoder = ObsEncoder::new(
-            &root / "encoder",
+            encoder_vs.root() / "encoder",
             &layout.cameras,
             layout.proprio_dim,
             &cfg.critic_encoder,
         )?;
-        let q = EnsembleMlp::new(
-            &root / "q",
-            encoder.out_dim() + layout.chunk_dim(cfg.replan),
-            1,
-            &cfg.critic,
-        )?;
+        let q = q_heads(q_vs, encoder.out_dim(), layout, cfg)?;
         Ok(Self { encoder, q })
     }
 
     fn features(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
         Ok(self.encoder.forward(&obs.images, &obs.proprio)?)
     }
+}
 
-    /// `features [R, F]`, `chunks [R, C*A]` -> `[E, R]`.
-    fn q_values(&self, features: &Tensor, chunks: &Tensor) -> Result<Tensor, AgentError> {
-        let x = Tensor::cat(&[features, chunks], 1);
-        Ok(self.q.forward(&x)?.squeeze_dim(2))
-    }
+/// The ensemble of Q heads on `features (F) + chunk (C*A)`, under `q`.
+fn q_heads(
+    vs: &VarStore,
+    feature_dim: i64,
+    layout: &Layout,
+    cfg: &ExpoFtConfig,
+) -> Result<EnsembleMlp, AgentError> {
+    Ok(EnsembleMlp::new(
+        vs.root() / "q",
+        feature_dim + layout.chunk_dim(cfg.replan),
+        1,
+        &cfg.critic,
+    )?)
+}
 
-    /// Only the members listed (`[J]`): `[J, R]`.
-    fn q_members(
-        &self,
-        features: &Tensor,
-        chunks: &Tensor,
-        members: &Tensor,
-    ) -> Result<Tensor, AgentError> {
-        let x = Tensor::cat(&[features, chunks], 1);
-        Ok(self.q.forward_members(&x, members)?.squeeze_dim(2))
-    }
+/// Every member's Q: `features [R, F]`, `chunks [R, C*A]` -> `[E, R]`.
+fn q_values(q: &EnsembleMlp, features: &Tensor, chunks: &Tensor) -> Result<Tensor, AgentError> {
+    let x = Tensor::cat(&[features, chunks], 1);
+    Ok(q.forward(&x)?.squeeze_dim(2))
+}
+
+/// Only the members listed (`[J]`): `[J, R]`.
+fn q_members(
+    q: &EnsembleMlp,
+    features: &Tensor,
+    chunks: &Tensor,
+    members: &Tensor,
+) -> Result<Tensor, AgentError> {
+    let x = Tensor::cat(&[features, chunks], 1);
+    Ok(q.forward_members(&x, members)?.squeeze_dim(2))
 }
 
 /// The base policy: the small flow policy (CPU, sims, tests) or pi0.5.
@@ -539,18 +562,19 @@ pub struct ExpoFt {
     cfg: ExpoFtConfig,
     layout: Layout,
     device: Device,
+    encoder_vs: VarStore,
     critic_vs: VarStore,
     critic: Critic,
+    /// Polyak copy of the Q heads (no encoder: see [`Critic`]).
     critic_target_vs: VarStore,
-    critic_target: Critic,
+    critic_target: EnsembleMlp,
     edit_vs: VarStore,
     edit: TanhGaussian,
     alpha_vs: VarStore,
     temperature: Temperature,
     base_vs: VarStore,
     base: Base,
-    base_target_vs: VarStore,
-    base_target: Base,
+    encoder_opt: Adam,
     critic_opt: Adam,
     edit_opt: Adam,
     alpha_opt: Adam,
@@ -568,14 +592,15 @@ impl ExpoFt {
     ) -> Result<Self, AgentError> {
         cfg.validate()?;
         tch::manual_seed(seed as i64);
+        let encoder_vs = VarStore::new(device);
         let critic_vs = VarStore::new(device);
-        let critic = Critic::new(&critic_vs, &layout, &cfg)?;
+        let critic = Critic::new(&encoder_vs, &critic_vs, &layout, &cfg)?;
+        let feat = critic.encoder.out_dim();
         let mut critic_target_vs = VarStore::new(device);
-        let critic_target = Critic::new(&critic_target_vs, &layout, &cfg)?;
+        let critic_target = q_heads(&critic_target_vs, feat, &layout, &cfg)?;
         critic_target_vs.copy(&critic_vs)?;
         critic_target_vs.freeze();
         let edit_vs = VarStore::new(device);
-        let feat = critic.encoder.out_dim();
         let chunk = layout.chunk_dim(cfg.replan);
         let edit = TanhGaussian::new(edit_vs.root() / "edit", feat + chunk, chunk, &cfg.edit)?;
         let alpha_vs = VarStore::new(device);
@@ -586,10 +611,7 @@ impl ExpoFt {
             expo_pi05::load::load_checkpoint_into(&pi05_weights(&base_vs), path)
                 .map_err(pi05_error)?;
         }
-        let mut base_target_vs = VarStore::new(device);
-        let base_target = Base::new(&base_target_vs, &layout, &cfg)?;
-        base_target_vs.copy(&base_vs)?;
-        base_target_vs.freeze();
+        let encoder_opt = Adam::new(&encoder_vs, cfg.lr);
         let critic_opt = Adam::new(&critic_vs, cfg.lr);
         let edit_opt = Adam::new(&edit_vs, cfg.lr);
         let alpha_opt = Adam::new(&alpha_vs, cfg.lr);
@@ -598,6 +620,7 @@ impl ExpoFt {
             cfg,
             layout,
             device,
+            encoder_vs,
             critic_vs,
             critic,
             critic_target_vs,
@@ -608,8 +631,7 @@ impl ExpoFt {
             temperature,
             base_vs,
             base,
-            base_target_vs,
-            base_target,
+            encoder_opt,
             critic_opt,
             edit_opt,
             alpha_opt,
@@ -654,36 +676,76 @@ impl ExpoFt {
         }
     }
 
+    /// The TD target of `batch` at its (augmented) next observations
+    /// `next`: OTF over `N` chunks of the **online** base policy and their
+    /// edits picks `a*` by the minimum of one random pair of target heads
+    /// (`choose`), and an independently drawn pair (`value`) values it:
+    /// `y = R + gamma^k (1 - done) min_{value} Q'(s', a*)`. Returns `y`
+    /// `[B]` and the share of edited winners.
+    fn td_target_of(
+        &self,
+        batch: &ChunkBatch,
+        next: &ObsTensors,
+        choose: &Tensor,
+        value: &Tensor,
+    ) -> Result<(Tensor, f64), AgentError> {
+        let n = self.cfg.num_samples as i64;
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        tch::no_grad(|| {
+            let features = self.critic.features(next)?;
+            let base = self.base.propose(next, n, c, self.cfg.flow_steps, a)?;
+            let choice = self.nets().otf(&features, &base, choose)?;
+            let v = q_members(&self.critic_target, &features, &choice.chunk, value)?
+                .min_dim(0, false)
+                .0;
+            let y = td_target(&batch.reward, &batch.discount, &batch.done, &v);
+            Ok((y, choice.edited.mean(Kind::Float).double_value(&[])))
+        })
+    }
+
+    /// The TD target of `batch` as it is (no augmentation), choosing among
+    /// the candidates with target members `choose` and valuing the winner
+    /// with members `value`: what a critic step regresses on, for
+    /// inspection (Q-bias measurements, tests). Draws from libtorch's
+    /// generator (reseed it for a repeatable answer).
+    pub fn td_target_with(
+        &self,
+        batch: &ChunkBatch,
+        choose: &[i64],
+        value: &[i64],
+    ) -> Result<Tensor, AgentError> {
+        let members = self.cfg.critic.members;
+        let to_tensor = |m: &[i64]| {
+            if m.is_empty() || m.iter().any(|&i| !(0..members).contains(&i)) {
+                return Err(AgentError::Config(format!(
+                    "target members {m:?}: expected at least one index in 0..{members}"
+                )));
+            }
+            Ok(Tensor::from_slice(m).to_device(self.device))
+        };
+        let (choose, value) = (to_tensor(choose)?, to_tensor(value)?);
+        let batch = batch.to_device(self.device);
+        Ok(self
+            .td_target_of(&batch, &batch.next_obs, &choose, &value)?
+            .0)
+    }
+
     /// One critic step on `batch` (already sampled); returns (loss, q mean,
     /// target mean, edited share) and the augmented observations for reuse.
     fn critic_step(&mut self, batch: &ChunkBatch) -> Result<(UpdateInfo, ObsTensors), AgentError> {
         let obs = batch.obs.augmented(&self.cfg.augment);
         let next = batch.next_obs.augmented(&self.cfg.augment);
-        let members = target_members(&mut self.rng, &self.cfg, self.device);
-        let n = self.cfg.num_samples as i64;
-        let (c, a) = (self.cfg.replan, self.layout.action_dim);
-        let (target, edited_share) = tch::no_grad(|| -> Result<(Tensor, f64), AgentError> {
-            // The target encoder's features serve both the target Q-nets and
-            // the edit policy at s' (the target encoder trails the online one by
-            // Polyak averaging, so the edit policy sees nearly its own features).
-            let score_features = self.critic_target.features(&next)?;
-            let base = self
-                .base_target
-                .propose(&next, n, c, self.cfg.flow_steps, a)?;
-            let choice = self.nets().otf(
-                &self.critic_target,
-                &score_features,
-                &score_features,
-                &base,
-                &members,
-            )?;
-            let y = td_target(&batch.reward, &batch.discount, &batch.done, &choice.value);
-            Ok((y, choice.edited.mean(Kind::Float).double_value(&[])))
-        })?;
+        let choose = target_members(&mut self.rng, &self.cfg, self.device);
+        let value = target_members(&mut self.rng, &self.cfg, self.device);
+        let (target, edited_share) = self.td_target_of(batch, &next, &choose, &value)?;
         let features = self.critic.features(&obs)?;
-        let q = self.critic.q_values(&features, &batch.actions)?;
+        let q = q_values(&self.critic.q, &features, &batch.actions)?;
         let loss = (&q - target.unsqueeze(0)).square().mean(Kind::Float);
-        self.critic_opt.backward_step(&loss);
+        self.encoder_opt.zero_grad();
+        self.critic_opt.zero_grad();
+        loss.backward();
+        self.encoder_opt.step();
+        self.critic_opt.step();
         polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau_critic)?;
         let info = UpdateInfo {
             critic_loss: loss.double_value(&[]),
@@ -696,34 +758,34 @@ impl ExpoFt {
     }
 
     /// Flow-matching step of the base policy on `obs` (augmented) and target
-    /// chunks `[B, H*A]`; Polyak of its target copy.
+    /// chunks `[B, H*A]`.
     fn base_step(&mut self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
         self.base_opt.zero_grad();
         let loss = self.base.backward_loss(obs, chunks)?;
         self.base_opt.step();
-        polyak_update(&self.base_target_vs, &self.base_vs, self.cfg.tau_base)?;
         Ok(loss)
     }
 
-    /// Edit-policy step (maximise Q of edited base chunks with an entropy
-    /// bonus), then the temperature step. Returns (edit loss, alpha, entropy).
-    fn edit_and_alpha_step(&mut self, obs: &ObsTensors) -> Result<(f64, f64, f64), AgentError> {
-        let (c, a) = (self.cfg.replan, self.layout.action_dim);
-        let (features, base) = tch::no_grad(|| -> Result<(Tensor, Tensor), AgentError> {
-            let f = self.critic.features(obs)?;
-            let b = self.base.propose(obs, 1, c, self.cfg.flow_steps, a)?;
-            Ok((f, b))
-        })?;
-        let (edited, log_prob) = self.nets().edit_chunks(&features, &base, false)?;
-        let q = self
-            .critic
-            .q_values(&features, &edited)?
-            .mean_dim(0, false, Kind::Float);
+    /// Edit-policy step on the critic's last minibatch: the edit of each
+    /// **stored executed chunk** `actions [B, C*A]` (policy, edited, human
+    /// or demonstration alike), on the same augmented `obs` the critic saw,
+    /// maximises the online members' mean Q with an entropy bonus; then the
+    /// temperature step. Returns (edit loss, alpha, entropy).
+    pub fn edit_and_alpha_step(
+        &mut self,
+        obs: &ObsTensors,
+        actions: &Tensor,
+    ) -> Result<(f64, f64, f64), AgentError> {
+        let features = tch::no_grad(|| self.critic.features(obs))?;
+        let (edited, log_prob) = self.nets().edit_chunks(&features, actions, false)?;
+        let q = q_values(&self.critic.q, &features, &edited)?.mean_dim(0, false, Kind::Float);
         let alpha = self.temperature.alpha().detach();
         let loss = (&alpha * &log_prob - q).mean(Kind::Float);
         self.edit_opt.backward_step(&loss);
         let entropy = (-log_prob).detach();
-        let target_entropy = self.cfg.target_entropy(self.layout.chunk_dim(c));
+        let target_entropy = self
+            .cfg
+            .target_entropy(self.layout.chunk_dim(self.cfg.replan));
         let alpha_loss = self.temperature.loss(&entropy, target_entropy)?;
         self.alpha_opt.backward_step(&alpha_loss);
         Ok((
@@ -776,7 +838,7 @@ impl ExpoFt {
                 };
             }
             info.base_loss = base_loss / self.cfg.base_steps as f64;
-            let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs)?;
+            let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs, &batch.actions)?;
             info.edit_loss = edit_loss;
             info.alpha = alpha;
             info.edit_entropy = entropy;
@@ -797,11 +859,6 @@ impl ExpoFt {
         Ok(loss)
     }
 
-    /// After SFT: the base target starts equal to the finetuned base.
-    pub fn sync_base_target(&mut self) -> Result<(), AgentError> {
-        Ok(expo_nets::hard_copy(&self.base_target_vs, &self.base_vs)?)
-    }
-
     /// One decision for one observation: OTF over N base samples and their
     /// edits, scored by the minimum of a random pair of target Q-nets.
     pub fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
@@ -816,9 +873,9 @@ impl ExpoFt {
         self.nets().act_base(obs)
     }
 
-    /// A copy of the acting networks (base, critic, target critic, edit
-    /// policy) as they are now, with its own RNG: what an acting thread
-    /// uses while updates go on elsewhere.
+    /// A copy of the acting networks (base, critic encoder and heads,
+    /// target heads, edit policy) as they are now, with its own RNG: what
+    /// an acting thread uses while updates go on elsewhere.
     pub fn acting_copy(&self, seed: u64) -> Result<OtfPolicy, AgentError> {
         let mut p = OtfPolicy::new(self.cfg.clone(), self.layout.clone(), seed, self.device)?;
         self.publish_into(&mut p)?;
@@ -828,42 +885,45 @@ impl ExpoFt {
     /// Copies the acting networks into `policy` (no allocation) and stamps
     /// it with the number of update rounds behind these weights.
     pub fn publish_into(&self, policy: &mut OtfPolicy) -> Result<(), AgentError> {
-        policy.copy_nets(
-            [
-                &self.base_vs,
-                &self.critic_vs,
-                &self.critic_target_vs,
-                &self.edit_vs,
-            ],
-            self.updates,
-        )
+        policy.copy_nets(self.acting_stores(), self.updates)
     }
 
-    /// Every network and optimiser, by file stem, for checkpoints.
+    fn acting_stores(&self) -> [&VarStore; 5] {
+        [
+            &self.base_vs,
+            &self.encoder_vs,
+            &self.critic_vs,
+            &self.critic_target_vs,
+            &self.edit_vs,
+        ]
+    }
+
+    /// Every network, by file stem, for checkpoints.
     pub fn var_stores(&self) -> [(&'static str, &VarStore); 6] {
         [
+            ("encoder", &self.encoder_vs),
             ("critic", &self.critic_vs),
             ("critic_target", &self.critic_target_vs),
             ("edit", &self.edit_vs),
             ("temperature", &self.alpha_vs),
             ("base", &self.base_vs),
-            ("base_target", &self.base_target_vs),
         ]
     }
 
     pub fn var_stores_mut(&mut self) -> [(&'static str, &mut VarStore); 6] {
         [
+            ("encoder", &mut self.encoder_vs),
             ("critic", &mut self.critic_vs),
             ("critic_target", &mut self.critic_target_vs),
             ("edit", &mut self.edit_vs),
             ("temperature", &mut self.alpha_vs),
             ("base", &mut self.base_vs),
-            ("base_target", &mut self.base_target_vs),
         ]
     }
 
-    pub fn optimizers(&self) -> [(&'static str, &Adam); 4] {
+    pub fn optimizers(&self) -> [(&'static str, &Adam); 5] {
         [
+            ("encoder", &self.encoder_opt),
             ("critic", &self.critic_opt),
             ("edit", &self.edit_opt),
             ("temperature", &self.alpha_opt),
@@ -871,8 +931,9 @@ impl ExpoFt {
         ]
     }
 
-    pub fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 4] {
+    pub fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 5] {
         [
+            ("encoder", &mut self.encoder_opt),
             ("critic", &mut self.critic_opt),
             ("edit", &mut self.edit_opt),
             ("temperature", &mut self.alpha_opt),
@@ -925,50 +986,46 @@ struct ActingNets<'a> {
     device: Device,
     base: &'a Base,
     critic: &'a Critic,
-    critic_target: &'a Critic,
+    critic_target: &'a EnsembleMlp,
     edit: &'a TanhGaussian,
 }
 
 impl ActingNets<'_> {
-    /// Edits base chunks with the edit policy: `features [B*n, F]` (detached),
-    /// `base [B*n, C*A]` -> (edited chunk, log-prob of the edit `[B*n]`).
+    /// Edits chunks with the edit policy: `features [R, F]` (detached),
+    /// `chunks [R, C*A]` -> (edited chunk, log-prob of the edit `[R]`).
     fn edit_chunks(
         &self,
         features: &Tensor,
-        base: &Tensor,
+        chunks: &Tensor,
         deterministic: bool,
     ) -> Result<(Tensor, Tensor), AgentError> {
-        let x = Tensor::cat(&[features, base], 1);
+        let x = Tensor::cat(&[features, chunks], 1);
         let s = self.edit.sample(&x, deterministic)?;
-        let edited = (base + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
-        let log_prob = scaled_edit_log_prob(&s.log_prob, base.size()[1], self.cfg.edit_scale);
+        let edited = (chunks + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
+        let log_prob = scaled_edit_log_prob(&s.log_prob, chunks.size()[1], self.cfg.edit_scale);
         Ok((edited, log_prob))
     }
 
     /// OTF selection among `base [B*N, C*A]` and their edits, scored by the
-    /// minimum over `members` of `critic`'s Q on `score_features [B, F]`;
-    /// the edit policy sees `edit_features [B, F]`.
+    /// minimum over `members` of the target heads on the encoder's
+    /// `features [B, F]` (which the edit policy sees too).
     fn otf(
         &self,
-        critic: &Critic,
-        score_features: &Tensor,
-        edit_features: &Tensor,
+        features: &Tensor,
         base: &Tensor,
         members: &Tensor,
     ) -> Result<OtfChoice, AgentError> {
-        let b = score_features.size()[0];
+        let b = features.size()[0];
         let n = self.cfg.num_samples as i64;
         let d = base.size()[1];
-        let edit_in = edit_features.repeat_interleave_self_int(n, 0, None);
+        let edit_in = features.repeat_interleave_self_int(n, 0, None);
         let (edited, _) = self.edit_chunks(&edit_in, base, false)?;
         // Candidates [B, 2N, D]: the N base chunks, then their N edits.
         let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
         let flat = candidates.view([b * 2 * n, d]);
-        let feats = score_features.repeat_interleave_self_int(2 * n, 0, None);
+        let feats = features.repeat_interleave_self_int(2 * n, 0, None);
         let j = members.size()[0];
-        let q = critic
-            .q_members(&feats, &flat, members)?
-            .view([j, b, 2 * n]);
+        let q = q_members(self.critic_target, &feats, &flat, members)?.view([j, b, 2 * n]);
         let all = Tensor::arange(j, (Kind::Int64, q.device()));
         let (best, value) = otf_select(&q, &all);
         let chunk = candidates
@@ -983,16 +1040,15 @@ impl ActingNets<'_> {
     }
 
     /// One OTF decision for one observation, scored by `members` of the
-    /// target critic.
+    /// target heads.
     fn act(&self, obs: &Observation, members: &Tensor) -> Result<Decision, AgentError> {
         let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         let n = self.cfg.num_samples as i64;
         tch::no_grad(|| {
             let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
-            let score = self.critic_target.features(&t)?;
-            let edit = self.critic.features(&t)?;
-            let choice = self.otf(self.critic_target, &score, &edit, &base, members)?;
+            let features = self.critic.features(&t)?;
+            let choice = self.otf(&features, &base, members)?;
             Ok(Decision {
                 chunk: Vec::<f32>::try_from(&choice.chunk.view([-1]))?,
                 edited: choice.edited.double_value(&[0]) > 0.5,
@@ -1021,10 +1077,11 @@ pub struct OtfPolicy {
     device: Device,
     base_vs: VarStore,
     base: Base,
+    encoder_vs: VarStore,
     critic_vs: VarStore,
     critic: Critic,
     critic_target_vs: VarStore,
-    critic_target: Critic,
+    critic_target: EnsembleMlp,
     edit_vs: VarStore,
     edit: TanhGaussian,
     rng: ChaCha8Rng,
@@ -1040,16 +1097,18 @@ impl OtfPolicy {
     ) -> Result<Self, AgentError> {
         let mut base_vs = VarStore::new(device);
         let base = Base::new(&base_vs, &layout, &cfg)?;
+        let mut encoder_vs = VarStore::new(device);
         let mut critic_vs = VarStore::new(device);
-        let critic = Critic::new(&critic_vs, &layout, &cfg)?;
-        let mut critic_target_vs = VarStore::new(device);
-        let critic_target = Critic::new(&critic_target_vs, &layout, &cfg)?;
-        let mut edit_vs = VarStore::new(device);
+        let critic = Critic::new(&encoder_vs, &critic_vs, &layout, &cfg)?;
         let feat = critic.encoder.out_dim();
+        let mut critic_target_vs = VarStore::new(device);
+        let critic_target = q_heads(&critic_target_vs, feat, &layout, &cfg)?;
+        let mut edit_vs = VarStore::new(device);
         let chunk = layout.chunk_dim(cfg.replan);
         let edit = TanhGaussian::new(edit_vs.root() / "edit", feat + chunk, chunk, &cfg.edit)?;
         for vs in [
             &mut base_vs,
+            &mut encoder_vs,
             &mut critic_vs,
             &mut critic_target_vs,
             &mut edit_vs,
@@ -1062,6 +1121,7 @@ impl OtfPolicy {
             device,
             base_vs,
             base,
+            encoder_vs,
             critic_vs,
             critic,
             critic_target_vs,
@@ -1085,15 +1145,19 @@ impl OtfPolicy {
         }
     }
 
-    /// Copies `[base, critic, critic target, edit]` weights in.
-    fn copy_nets(&mut self, from: [&VarStore; 4], version: u64) -> Result<(), AgentError> {
-        let to = [
+    fn stores(&self) -> [&VarStore; 5] {
+        [
             &self.base_vs,
+            &self.encoder_vs,
             &self.critic_vs,
             &self.critic_target_vs,
             &self.edit_vs,
-        ];
-        for (t, f) in to.into_iter().zip(from) {
+        ]
+    }
+
+    /// Copies `[base, encoder, critic heads, target heads, edit]` weights in.
+    fn copy_nets(&mut self, from: [&VarStore; 5], version: u64) -> Result<(), AgentError> {
+        for (t, f) in self.stores().into_iter().zip(from) {
             expo_nets::hard_copy(t, f)?;
         }
         self.version = version;
@@ -1102,15 +1166,7 @@ impl OtfPolicy {
 
     /// Copies another published policy's weights (and version) in.
     pub fn copy_from(&mut self, other: &OtfPolicy) -> Result<(), AgentError> {
-        self.copy_nets(
-            [
-                &other.base_vs,
-                &other.critic_vs,
-                &other.critic_target_vs,
-                &other.edit_vs,
-            ],
-            other.version,
-        )
+        self.copy_nets(other.stores(), other.version)
     }
 
     /// Update rounds the agent had done when these weights were published.

@@ -287,3 +287,90 @@ fn a_reachable_entropy_target_lowers_alpha_and_an_unreachable_one_raises_it() {
         }
     }
 }
+
+/// Adds `scale * noise` to every weight of the agent's store `name`.
+fn perturb(agent: &ExpoFt, name: &str, scale: f64) {
+    let (_, vs) = agent
+        .var_stores()
+        .into_iter()
+        .find(|(n, _)| *n == name)
+        .unwrap();
+    tch::no_grad(|| {
+        for (_, mut t) in vs.variables() {
+            let _ = t.g_add_(&(t.randn_like() * scale));
+        }
+    });
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+#[test]
+fn the_td_target_proposes_from_the_online_base_policy() {
+    let _t = torch_lock();
+    let (agent, _) = tiny_agent();
+    // No base-policy target is kept at all: only the Q heads have one.
+    let names: Vec<&str> = agent.var_stores().iter().map(|(n, _)| *n).collect();
+    assert!(!names.iter().any(|n| n.starts_with("base_")), "{names:?}");
+    let batch = tiny_batch(8);
+    let y = |agent: &ExpoFt| {
+        tch::manual_seed(11);
+        agent.td_target_with(&batch, &[0, 1], &[2, 3]).unwrap()
+    };
+    let before = y(&agent);
+    assert_eq!(max_diff(&before, &y(&agent)), 0.0, "seeded: repeatable");
+    // Moving the online base moves the proposals, so the target.
+    perturb(&agent, "base", 0.5);
+    assert!(max_diff(&before, &y(&agent)) > 1e-4);
+    let err = agent.td_target_with(&batch, &[0, 4], &[1]).unwrap_err();
+    assert!(err.to_string().contains("0..4"), "{err}");
+}
+
+#[test]
+fn the_winner_is_chosen_by_one_pair_and_valued_by_another() {
+    let _t = torch_lock();
+    let (agent, _) = tiny_agent();
+    // Make the members disagree so that the pair matters.
+    perturb(&agent, "critic_target", 0.3);
+    let batch = tiny_batch(8);
+    let y = |choose: &[i64], value: &[i64]| {
+        tch::manual_seed(5);
+        agent.td_target_with(&batch, choose, value).unwrap()
+    };
+    // The value depends on the valuing pair for a fixed choosing pair ...
+    assert!(max_diff(&y(&[0, 1], &[0, 1]), &y(&[0, 1], &[2, 3])) > 1e-5);
+    // ... and the winner on the choosing pair for a fixed valuing pair.
+    assert!(max_diff(&y(&[0, 1], &[2, 3]), &y(&[1, 2], &[2, 3])) > 1e-7);
+    // Choosing and valuing with the same pair is the max of the minimum:
+    // never below valuing another pair's winner with that pair.
+    let biased = y(&[2, 3], &[2, 3]);
+    let double = y(&[0, 1], &[2, 3]);
+    let gap = (&biased - &double).min().double_value(&[]);
+    assert!(
+        gap >= -1e-6,
+        "max-of-min below the double estimate by {gap}"
+    );
+}
+
+#[test]
+fn the_edit_step_edits_the_batchs_stored_chunk() {
+    use expo_algos::expo_ft::ObsTensors;
+    let _t = torch_lock();
+    let batch = tiny_batch(6);
+    let obs = ObsTensors {
+        images: batch.obs.images.iter().map(|i| i.copy()).collect(),
+        proprio: batch.obs.proprio.copy(),
+    };
+    let loss = |actions: &Tensor| {
+        let (mut agent, _) = tiny_agent();
+        tch::manual_seed(3);
+        agent.edit_and_alpha_step(&obs, actions).unwrap().0
+    };
+    let zeros = Tensor::zeros([6, 4], (tch::Kind::Float, Device::Cpu));
+    let other = Tensor::full([6, 4], 0.7, (tch::Kind::Float, Device::Cpu));
+    // The same stored chunk: the same step, bit for bit; another chunk:
+    // another loss (a freshly sampled base chunk would ignore it).
+    assert_eq!(loss(&zeros), loss(&zeros));
+    assert_ne!(loss(&zeros), loss(&other));
+}

@@ -135,7 +135,7 @@ fn expo_ft_acts_and_updates_with_a_pi05_base() {
 }
 
 #[test]
-fn a_pi05_checkpoint_loads_into_the_base_and_its_target() {
+fn a_pi05_checkpoint_loads_into_the_base() {
     let _t = torch_lock();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("pi05.safetensors");
@@ -148,10 +148,8 @@ fn a_pi05_checkpoint_loads_into_the_base_and_its_target() {
     let stores = agent.var_stores();
     let key = "paligemma_with_expert.paligemma.model.language_model.layers.1.mlp.down_proj.weight";
     let want = &source.weights().variables()[key];
-    for name in ["base", "base_target"] {
-        let (_, vs) = stores.iter().find(|(n, _)| *n == name).unwrap();
-        assert!(vs.variables()[key].equal(want), "{name}");
-    }
+    let (_, vs) = stores.iter().find(|(n, _)| *n == "base").unwrap();
+    assert!(vs.variables()[key].equal(want));
     // A checkpoint of another size is refused with the key and the shapes.
     let mut other = pi05_model();
     other.action_dim = 6;

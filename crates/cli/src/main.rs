@@ -64,7 +64,23 @@ enum Command {
     Doctor,
 }
 
+/// Keeps freed memory in the heap: libtorch's large temporaries (the
+/// encoders' activations, tens of MB each) would otherwise come from fresh
+/// `mmap`s and go back to the kernel on every free, about 3 million page
+/// faults per `bench learner` run (an update round 13% slower). glibc only;
+/// elsewhere the allocator's defaults stand.
+fn keep_freed_memory_in_the_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it runs before any
+    // other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20); // glibc's largest
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 fn main() -> Result<()> {
+    keep_freed_memory_in_the_heap();
     match Cli::parse().command {
         Command::Train(args) => train::train(&args),
         Command::Serve(args) => net::serve(&args),

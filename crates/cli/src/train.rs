@@ -71,6 +71,11 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         s.wall_s / 60.0
     );
     println!(
+        "human steps:    {} ({:.1}% of the online steps)",
+        s.human_steps,
+        100.0 * s.human_steps as f64 / s.online_steps.max(1) as f64
+    );
+    println!(
         "files:          metrics.jsonl, evals.jsonl, curves.png, checkpoint/ in {}",
         args.out.display()
     );

@@ -61,13 +61,28 @@ pub struct World<'a> {
     pub sim: Option<&'a dyn std::any::Any>,
 }
 
+/// What a device is told when an episode starts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EpisodeStart {
+    /// The actor's episode number.
+    pub index: u64,
+    /// The run's online steps so far.
+    pub online_steps: u64,
+    /// The run's last online episodes (the simulated human's window) ...
+    pub recent_episodes: u32,
+    /// ... and how many of them the policy failed (no success, or a person
+    /// stepped in).
+    pub recent_failures: u32,
+    /// Steps a person controlled over the run so far.
+    pub human_steps: u64,
+}
+
 /// An intervention device, polled once per control tick.
 pub trait Device: Send {
     /// A short name for logs (`spacemouse`, `gamepad`, `keyboard`, `expert`).
     fn name(&self) -> &str;
-    /// Called when an episode starts: `index` is the actor's episode number,
-    /// `online_steps` the run's online steps so far.
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
+    /// Called when an episode starts.
+    fn begin_episode(&mut self, _start: &EpisodeStart) -> Result<(), HilError> {
         Ok(())
     }
     /// Everything the device said since the last tick; never blocks for

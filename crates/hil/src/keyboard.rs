@@ -132,7 +132,7 @@ impl<S: Source> Device for Keyboard<S> {
         "keyboard"
     }
 
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
+    fn begin_episode(&mut self, _start: &crate::EpisodeStart) -> Result<(), HilError> {
         self.mapping.reset();
         self.held = [(0.0, 0); 6];
         Ok(())

@@ -16,7 +16,9 @@ pub mod safety;
 pub mod source;
 pub mod spacemouse;
 
-pub use device::{ActionMap, Device, DeviceInput, EngageMode, Label, MappingConfig, World};
+pub use device::{
+    ActionMap, Device, DeviceInput, EngageMode, EpisodeStart, Label, MappingConfig, World,
+};
 pub use safety::{ClampCounts, SafeEnv, Safety, SafetyConfig};
 
 use thiserror::Error;

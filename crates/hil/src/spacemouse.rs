@@ -165,7 +165,7 @@ impl<S: Source> Device for SpaceMouse<S> {
         "spacemouse"
     }
 
-    fn begin_episode(&mut self, _index: u64, _online_steps: u64) -> Result<(), HilError> {
+    fn begin_episode(&mut self, _start: &crate::EpisodeStart) -> Result<(), HilError> {
         self.mapping.reset();
         Ok(())
     }

@@ -26,9 +26,10 @@ use expo_hil::keyboard::{Keyboard, Terminal};
 use expo_hil::source::Replay;
 use expo_hil::spacemouse::SpaceMouse;
 use expo_hil::{
-    ActionMap, Device, DeviceInput, HilError, Label, MappingConfig, SafeEnv, SafetyConfig, World,
+    ActionMap, Device, DeviceInput, EpisodeStart, HilError, Label, MappingConfig, SafeEnv,
+    SafetyConfig, World,
 };
-use expo_sim::{CubePick, HumanConfig, SimulatedHuman};
+use expo_sim::{CubePick, HumanConfig, HumanContext, SimulatedHuman};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -50,6 +51,25 @@ pub struct EpisodeTicket {
     pub online_steps: u64,
     /// Actions per decision, `C`.
     pub replan: usize,
+    /// The run's last online episodes (at most `human.window`) and how many
+    /// of them the policy failed, and the human steps so far: what the
+    /// simulated human's watch probability and budget follow.
+    pub recent_episodes: u32,
+    pub recent_failures: u32,
+    pub human_steps: u64,
+}
+
+impl EpisodeTicket {
+    /// What the intervention device is told at the episode's start.
+    pub fn device_start(&self) -> EpisodeStart {
+        EpisodeStart {
+            index: self.index,
+            online_steps: self.online_steps,
+            recent_episodes: self.recent_episodes,
+            recent_failures: self.recent_failures,
+            human_steps: self.human_steps,
+        }
+    }
 }
 
 /// How the actor acted in one episode, for the learner's metrics.
@@ -98,10 +118,12 @@ pub trait Link {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Release {
-    /// The policy's remaining actions of the current chunk run.
-    #[default]
+    /// The policy's remaining actions of the current chunk run (planned
+    /// before the human moved the robot).
     Finish,
-    /// A new decision at once, from the current observation.
+    /// A new decision at once, from the current observation: the
+    /// default, as the authors do it (the plan is cleared at hand-back).
+    #[default]
     Replan,
 }
 
@@ -193,11 +215,18 @@ impl Device for ScriptedHuman {
         "expert"
     }
 
-    fn begin_episode(&mut self, index: u64, online_steps: u64) -> Result<(), HilError> {
+    fn begin_episode(&mut self, start: &EpisodeStart) -> Result<(), HilError> {
+        let index = start.index;
         self.human = SimulatedHuman::new(self.cfg.clone(), mix(self.seed, STREAM_HUMAN, index))
             .map_err(|e| HilError::Config(e.to_string()))?;
         let mut watch_rng = ChaCha8Rng::seed_from_u64(mix(self.seed, STREAM_WATCH, index));
-        self.human.begin_episode(online_steps, &mut watch_rng);
+        let ctx = HumanContext {
+            online_steps: start.online_steps,
+            recent_episodes: start.recent_episodes,
+            recent_failures: start.recent_failures,
+            human_steps: start.human_steps,
+        };
+        self.human.begin_episode(&ctx, &mut watch_rng);
         Ok(())
     }
 
@@ -334,8 +363,7 @@ impl<E: Env + 'static> Actor<E> {
     pub fn run_episode(&mut self, link: &mut dyn Link) -> Result<EpisodeOutcome, LearnerError> {
         let base = self.seed;
         let ticket = link.begin_episode(&|k| mix(base, STREAM_ONLINE, k))?;
-        self.device
-            .begin_episode(ticket.index, ticket.online_steps)?;
+        self.device.begin_episode(&ticket.device_start())?;
         let a = self.env.action_spec().dim();
         let mut obs = self.env.reset(ticket.seed)?;
         let clamps_before = self.env.counts().total();

@@ -4,8 +4,9 @@
 //! checkpoint behind.
 //!
 //! Layout of `<run>/checkpoint/`:
-//! `critic.safetensors`, `critic_target.safetensors`, `edit.safetensors`,
-//! `temperature.safetensors`, `base.safetensors`, `base_target.safetensors`,
+//! `encoder.safetensors` (the critic's encoder), `critic.safetensors` and
+//! `critic_target.safetensors` (its Q heads and their Polyak copy),
+//! `edit.safetensors`, `temperature.safetensors`, `base.safetensors`,
 //! `optimizers.safetensors` (keys `<optimiser>/m.<var>`, `<optimiser>/v.<var>`),
 //! `state.json` (agent counters and RNG, optimiser step counts, trainer state)
 //! and `config.toml` (the run's config).
@@ -21,7 +22,9 @@ use tch::Tensor;
 use crate::train::TrainerState;
 use crate::{LearnerError, TrainConfig};
 
-pub const CHECKPOINT_VERSION: u32 = 1;
+/// 2: the critic's encoder in a file of its own, no target encoder and no
+/// base-policy target (version 1 held both).
+pub const CHECKPOINT_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

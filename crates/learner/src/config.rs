@@ -111,14 +111,18 @@ pub struct OnlineConfig {
     pub schedule: Schedule,
     /// Stop early once an evaluation succeeds on every trial.
     pub stop_when_perfect: bool,
+    /// Update rounds start once this many online episodes are stored (the
+    /// authors' 10); the schedule counts its steps from there.
+    pub updates_after_episodes: u64,
 }
 
 impl Default for OnlineConfig {
     fn default() -> Self {
         Self {
-            steps: 10_000,
-            schedule: Schedule::PerStep { every: 40 },
+            steps: 8_000,
+            schedule: Schedule::PerStep { every: 25 },
             stop_when_perfect: false,
+            updates_after_episodes: 10,
         }
     }
 }

@@ -21,7 +21,7 @@ use std::time::Instant;
 use expo_algos::expo_ft::{Acting, ChunkBatch, Decision, ExpoFt, Layout, OtfPolicy, UpdateInfo};
 use expo_algos::AgentError;
 use expo_core::{
-    Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, StepRecord,
+    Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord,
 };
 use expo_replay::{
     ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader,
@@ -91,6 +91,19 @@ pub struct TrainerState {
     /// Online episodes a person discarded (not in the replay).
     #[serde(default)]
     pub discarded_episodes: u64,
+    /// Online steps when update rounds began (after
+    /// `online.updates_after_episodes` episodes); none before.
+    #[serde(default)]
+    pub updates_from_step: Option<u64>,
+}
+
+/// The recent online episodes as the simulated human sees them
+/// ([`Trainer::recent_outcomes`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RecentOutcomes {
+    pub episodes: u32,
+    pub failures: u32,
+    pub human_steps: u64,
 }
 
 /// What `train` reports at the end.
@@ -104,6 +117,8 @@ pub struct TrainSummary {
     pub first_perfect_at: Option<u64>,
     pub online_steps: u64,
     pub online_episodes: u64,
+    /// Online steps a person (or the simulated human) controlled.
+    pub human_steps: u64,
     pub wall_s: f64,
 }
 
@@ -352,6 +367,7 @@ impl Trainer {
                 buffer_episodes: 0,
                 open_steps: BTreeMap::new(),
                 discarded_episodes: 0,
+                updates_from_step: None,
             },
         };
         if resume && buffer.episodes().len() > state.buffer_episodes && state.phase != Phase::Sft {
@@ -553,7 +569,6 @@ impl Trainer {
         if let Some(b) = bar {
             b.finish_and_clear();
         }
-        agent.sync_base_target()?;
         let out = evaluate(&mut *agent, &mut self.eval_env, self.cfg.eval.trials, true)?;
         drop(agent);
         let successes = out.successes;
@@ -620,10 +635,26 @@ impl Trainer {
         Ok(())
     }
 
+    /// Marks where update rounds begin once `online.updates_after_episodes`
+    /// online episodes are in (and starts the update thread of the
+    /// asynchronous schedule).
+    fn start_updates_when_due(&mut self) -> Result<(), LearnerError> {
+        if self.state.updates_from_step.is_none()
+            && self.state.phase == Phase::Online
+            && self.state.online_episodes >= self.cfg.online.updates_after_episodes
+        {
+            self.state.updates_from_step = Some(self.state.online_steps);
+        }
+        self.start_updater()
+    }
+
     /// Under the asynchronous schedule: publishes the agent's weights and
-    /// starts the update thread (once the run is online).
+    /// starts the update thread (once update rounds are due).
     fn start_updater(&mut self) -> Result<(), LearnerError> {
         let Schedule::Async { every } = self.cfg.online.schedule else {
+            return Ok(());
+        };
+        let Some(from_step) = self.state.updates_from_step else {
             return Ok(());
         };
         if self.updater.is_some() || self.state.phase != Phase::Online {
@@ -632,6 +663,7 @@ impl Trainer {
         let plan = Plan {
             sampling: Sampling::new(&self.cfg, self.agent().layout().cameras.clone()),
             every: every as u64,
+            from_step,
             checkpoint_dir: self.out.join("checkpoint"),
             config: self.cfg.clone(),
         };
@@ -694,7 +726,7 @@ impl Trainer {
         if self.state.phase == Phase::Sft {
             self.sft()?;
         }
-        self.start_updater()?;
+        self.start_updates_when_due()?;
         if let Some(bar) = &self.bar {
             bar.set_prefix("online");
             bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
@@ -766,9 +798,13 @@ impl Trainer {
     /// evaluation when due, checkpoint and curves.
     fn after_episode(&mut self, mut m: EpisodeMetrics) -> Result<(), LearnerError> {
         let k = self.state.online_episodes;
+        let was_updating = self.state.updates_from_step.is_some();
+        self.start_updates_when_due()?;
         match self.cfg.online.schedule {
-            Schedule::PerEpisode { rounds } => self.update_rounds(rounds)?,
-            Schedule::EveryEpisodes { episodes, rounds } if k.is_multiple_of(episodes as u64) => {
+            Schedule::PerEpisode { rounds } if was_updating => self.update_rounds(rounds)?,
+            Schedule::EveryEpisodes { episodes, rounds }
+                if was_updating && k.is_multiple_of(episodes as u64) =>
+            {
                 self.update_rounds(rounds)?
             }
             _ => {}
@@ -868,6 +904,7 @@ impl Trainer {
                 .map(|e| e.online_steps),
             online_steps: self.state.online_steps,
             online_episodes: self.state.online_episodes,
+            human_steps: self.recent_outcomes().human_steps,
             wall_s: self.wall(),
         }
     }
@@ -1030,12 +1067,40 @@ impl Trainer {
                 steps: Vec::new(),
             },
         );
+        let recent = self.recent_outcomes();
         Ok(EpisodeTicket {
             index,
             seed,
             online_steps: self.state.online_steps,
             replan: self.cfg.agent.replan,
+            recent_episodes: recent.episodes,
+            recent_failures: recent.failures,
+            human_steps: recent.human_steps,
         })
+    }
+
+    /// The last `human.window` online episodes in the replay, how many of
+    /// them the policy failed (no success, or a person stepped in), and the
+    /// human steps of every online episode: what the simulated human
+    /// follows. Read from the replay, so a resumed run sees the same.
+    pub fn recent_outcomes(&self) -> RecentOutcomes {
+        let buffer = read(&self.buffer);
+        let online: Vec<&Episode> = buffer
+            .episodes()
+            .iter()
+            .filter(|e| e.meta.kind == EpisodeKind::Online)
+            .collect();
+        let window = self.cfg.human.window as usize;
+        let recent = &online[online.len().saturating_sub(window)..];
+        let human = |e: &Episode| e.steps.iter().filter(|s| s.source == Source::Human).count();
+        RecentOutcomes {
+            episodes: recent.len() as u32,
+            failures: recent
+                .iter()
+                .filter(|e| !e.success() || human(e) > 0)
+                .count() as u32,
+            human_steps: online.iter().map(|e| human(e) as u64).sum(),
+        }
     }
 
     /// `actor`'s open episode: its own number and the steps held.
@@ -1070,7 +1135,9 @@ impl Trainer {
                 u.check()?;
             }
             (None, Schedule::PerStep { every })
-                if self.state.online_steps.is_multiple_of(*every as u64) =>
+                if self.state.updates_from_step.is_some_and(|from| {
+                    (self.state.online_steps - from).is_multiple_of(*every as u64)
+                }) =>
             {
                 self.update_rounds(1)?;
             }

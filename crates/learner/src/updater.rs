@@ -107,6 +107,8 @@ pub(crate) struct Plan {
     pub(crate) sampling: Sampling,
     /// At most one round per this many online env steps.
     pub(crate) every: u64,
+    /// Online steps when rounds began: the budget counts from there.
+    pub(crate) from_step: u64,
     pub(crate) checkpoint_dir: PathBuf,
     pub(crate) config: TrainConfig,
 }
@@ -192,7 +194,7 @@ fn update_loop(
         let (mut updated, mut saved) = (false, false);
         {
             let mut a = lock(agent);
-            if a.updates() < steps / every {
+            if a.updates() < steps.saturating_sub(plan.from_step) / every {
                 let info = plan.sampling.round(&mut a, buffer)?;
                 a.publish_into(&mut spare)?;
                 shared.updates.store(a.updates(), Ordering::SeqCst);

@@ -49,6 +49,9 @@ impl Link for Recorder {
             seed: seed_of(0),
             online_steps: 0,
             replan: C,
+            recent_episodes: 0,
+            recent_failures: 0,
+            human_steps: 0,
         })
     }
     fn decide(&mut self, _obs: &Observation) -> Result<Decision, LearnerError> {
@@ -144,7 +147,16 @@ fn hand_back_across_chunks_finishes_or_replans_as_configured() {
         human(0.1),
         idle(),
     ];
-    let (finish, _) = episode(inputs.clone(), ActorConfig::default());
+    assert_eq!(
+        ActorConfig::default().release,
+        Release::Replan,
+        "the authors' hand-back is the default"
+    );
+    let finish = ActorConfig {
+        release: Release::Finish,
+        ..ActorConfig::default()
+    };
+    let (finish, _) = episode(inputs.clone(), finish);
     assert_eq!(
         &sources(&finish)[2..7],
         &[

@@ -282,10 +282,35 @@ impl FlowPolicy {
         self.check_rows("FlowPolicy noise", noise, b, self.chunk_dim())?;
         let dt = -1.0 / steps as f64;
         let mut x = noise.shallow_clone();
+        // The velocity net's first layer sees [features, x_t, emb(t)]: the
+        // features' part is the same at every step and the time's part the
+        // same for every row, so each is computed once (per call, per step).
+        let f = self.feature_dim();
+        let fixed =
+            self.velocity
+                .first_part(features, 0)
+                .map(|p| match self.velocity.first_bias() {
+                    Some(bias) => p + bias,
+                    None => p,
+                });
+        let d = self.chunk_dim();
+        let split_step = |x: &Tensor, fixed: &Tensor, t_k: f64| -> Option<Tensor> {
+            let t = Tensor::full([1], t_k, (features.kind(), features.device()));
+            let emb = sinusoid(&t, self.time_embed_dim);
+            let px = self.velocity.first_part(x, f)?;
+            let pt = self.velocity.first_part(&emb, f + d)?;
+            Some(self.velocity.forward_after_first(px + fixed + pt))
+        };
         for k in 0..steps {
             let t_k = 1.0 - k as f64 / steps as f64;
-            let t = Tensor::full([b], t_k, (features.kind(), features.device()));
-            x = &x + self.velocity_unchecked(features, &x, &t) * dt;
+            let v = fixed
+                .as_ref()
+                .and_then(|fixed| split_step(&x, fixed, t_k))
+                .unwrap_or_else(|| {
+                    let t = Tensor::full([b], t_k, (features.kind(), features.device()));
+                    self.velocity_unchecked(features, &x, &t)
+                });
+            x = &x + v * dt;
         }
         Ok(x.clamp(-1.0, 1.0))
     }

@@ -194,15 +194,45 @@ impl Mlp {
 
     /// The forward pass on an input the caller has already validated.
     pub(crate) fn forward_unchecked(&self, x: &Tensor) -> Tensor {
-        let mut h = x.shallow_clone();
-        for layer in &self.hidden {
-            h = layer.linear.forward(&h);
+        match self.hidden.first() {
+            Some(first) => self.forward_after_first(first.linear.forward(x)),
+            None => self.finish(self.out.forward(x)),
+        }
+    }
+
+    /// The first hidden Linear's product with the input columns
+    /// `from..from + x.size()[-1]` alone, without the bias: the input of the
+    /// first layer is a concatenation, so its pre-activation is the sum of
+    /// such parts plus [`Self::first_bias`]; a caller that holds one part
+    /// fixed over many calls computes it once. `None` without hidden layers.
+    pub(crate) fn first_part(&self, x: &Tensor, from: i64) -> Option<Tensor> {
+        let first = self.hidden.first()?;
+        let w = first.linear.ws.narrow(1, from, x.size()[x.dim() - 1]);
+        Some(x.matmul(&w.tr()))
+    }
+
+    /// The first hidden Linear's bias, if any.
+    pub(crate) fn first_bias(&self) -> Option<&Tensor> {
+        self.hidden.first()?.linear.bs.as_ref()
+    }
+
+    /// The rest of the forward pass from the first hidden layer's
+    /// pre-activation (its Linear's output).
+    pub(crate) fn forward_after_first(&self, pre: Tensor) -> Tensor {
+        let mut h = pre;
+        for (i, layer) in self.hidden.iter().enumerate() {
+            if i > 0 {
+                h = layer.linear.forward(&h);
+            }
             if let Some(norm) = &layer.norm {
                 h = norm.forward(&h);
             }
             h = self.activation.apply(&h);
         }
-        let y = self.out.forward(&h);
+        self.finish(self.out.forward(&h))
+    }
+
+    fn finish(&self, y: Tensor) -> Tensor {
         match self.final_activation {
             Some(a) => a.apply(&y),
             None => y,

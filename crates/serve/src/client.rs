@@ -368,6 +368,9 @@ impl Link for RemoteLink {
             ServerMessage::Begun {
                 online_steps,
                 durable,
+                recent_episodes,
+                recent_failures,
+                human_steps,
                 ..
             } => {
                 self.current = Some(Current {
@@ -383,6 +386,9 @@ impl Link for RemoteLink {
                     seed,
                     online_steps,
                     replan: self.opts.replan,
+                    recent_episodes,
+                    recent_failures,
+                    human_steps,
                 })
             }
             ServerMessage::Finished => {

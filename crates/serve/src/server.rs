@@ -822,11 +822,17 @@ fn handle(
                 return Ok(ServerMessage::Finished);
             }
             match trainer.open_episode(actor) {
-                Some((Some(e), steps)) if e == episode => ServerMessage::Begun {
-                    episode,
-                    online_steps: trainer.state().online_steps,
-                    durable: steps,
-                },
+                Some((Some(e), steps)) if e == episode => {
+                    let recent = trainer.recent_outcomes();
+                    ServerMessage::Begun {
+                        episode,
+                        online_steps: trainer.state().online_steps,
+                        durable: steps,
+                        recent_episodes: recent.episodes,
+                        recent_failures: recent.failures,
+                        human_steps: recent.human_steps,
+                    }
+                }
                 _ => {
                     if let Some(id) = trainer.stored_episode(actor, episode) {
                         return Ok(ServerMessage::EpisodeStored { episode, id });
@@ -836,6 +842,9 @@ fn handle(
                         episode,
                         online_steps: t.online_steps,
                         durable: 0,
+                        recent_episodes: t.recent_episodes,
+                        recent_failures: t.recent_failures,
+                        human_steps: t.human_steps,
                     }
                 }
             }

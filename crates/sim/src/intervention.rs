@@ -1,6 +1,17 @@
 //! The simulated human: the scripted expert, watching the policy, takes over
-//! when it is clearly failing and hands back once the gripper is on track.
-//! Its budget fades over training, as a person intervenes less and less.
+//! when it is failing and hands the robot back.
+//!
+//! Two behaviours (`human.mode`):
+//! - `adaptive` (the default), as a person watching a robot does: it
+//!   watches an episode with the probability that the policy failed
+//!   recently (the share of the last `window` online episodes that failed
+//!   or needed a person), takes over when progress stalls for `patience`
+//!   ticks (a missed grasp, a wrong heading), and hands back only once the
+//!   grasp is secure (holding the cube, lifted by `hand_back_lift` of the
+//!   lift height); it stops once `budget_steps` human steps are spent.
+//! - `fading`, the earlier behaviour, for comparison: the watch
+//!   probability fades linearly to zero over `fade_steps` online steps, and
+//!   the human hands back as soon as the gripper is on track above the cube.
 
 use expo_core::Action;
 use rand::Rng;
@@ -10,20 +21,44 @@ use crate::config::{ConfigError, CubePickConfig};
 use crate::cube_pick::CubePickState;
 use crate::expert::{Phase, ScriptedExpert};
 
+/// How the simulated human decides when to watch and when to hand back.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HumanMode {
+    /// Watches as often as the policy recently failed, within a budget of
+    /// human steps; hands back once the grasp is secure.
+    #[default]
+    Adaptive,
+    /// Watches with a probability that fades on a fixed schedule; hands
+    /// back once the gripper is on track above the cube.
+    Fading,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HumanConfig {
     /// Off: the policy always acts.
     pub enabled: bool,
+    pub mode: HumanMode,
     /// Ticks without progress after which the human takes over.
     pub patience: u32,
     /// A takeover lasts at least this many ticks.
     pub min_takeover: u32,
     /// Takeovers allowed per episode.
     pub max_takeovers: u32,
-    /// Probability that the human watches an episode at the start of training.
+    /// Probability that the human watches an episode before any online
+    /// episode is in (`adaptive`), or at the start of training (`fading`).
     pub initial_budget: f32,
-    /// Online steps over which that probability fades linearly to zero.
+    /// `adaptive`: recent online episodes whose failures set the watch
+    /// probability.
+    pub window: u32,
+    /// `adaptive`: human steps allowed over the whole run.
+    pub budget_steps: u64,
+    /// `adaptive`: the human hands back once holding the cube this far up,
+    /// as a share of the lift height (0: as soon as it is held).
+    pub hand_back_lift: f32,
+    /// `fading`: online steps over which the watch probability fades
+    /// linearly to zero.
     pub fade_steps: u64,
     /// Action noise of the human (the expert's noise, in action units).
     pub noise_std: f32,
@@ -33,40 +68,79 @@ impl Default for HumanConfig {
     fn default() -> Self {
         Self {
             enabled: true,
+            mode: HumanMode::Adaptive,
             patience: 15,
             min_takeover: 6,
             max_takeovers: 2,
             initial_budget: 1.0,
+            window: 10,
+            budget_steps: 1200,
+            hand_back_lift: 0.25,
             fade_steps: 6000,
             noise_std: 0.05,
         }
     }
 }
 
+/// What the run tells the human when an episode starts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HumanContext {
+    /// Online steps so far.
+    pub online_steps: u64,
+    /// The run's last online episodes (at most `window`) ...
+    pub recent_episodes: u32,
+    /// ... and how many of them the policy failed (no success, or a person
+    /// had to step in).
+    pub recent_failures: u32,
+    /// Steps a person controlled over the run so far.
+    pub human_steps: u64,
+}
+
 impl HumanConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
         if !(0.0..=1.0).contains(&self.initial_budget) {
-            return Err(ConfigError::Invalid(format!(
+            return bad(format!(
                 "human.initial_budget must be in [0, 1], got {}",
                 self.initial_budget
-            )));
+            ));
         }
         if self.patience == 0 {
-            return Err(ConfigError::Invalid(
-                "human.patience must be >= 1 tick".into(),
+            return bad("human.patience must be >= 1 tick".into());
+        }
+        if self.window == 0 {
+            return bad("human.window must be >= 1 episode".into());
+        }
+        if !(0.0..=1.0).contains(&self.hand_back_lift) {
+            return bad(format!(
+                "human.hand_back_lift must be in [0, 1] (a share of the lift height), got {}",
+                self.hand_back_lift
             ));
         }
         Ok(())
     }
 
     /// Probability that the human watches an episode that starts after
-    /// `online_steps` steps of online data.
+    /// `online_steps` steps of online data (the `fading` schedule).
     pub fn budget(&self, online_steps: u64) -> f32 {
         if !self.enabled || self.fade_steps == 0 {
             return 0.0;
         }
         let left = 1.0 - (online_steps as f32 / self.fade_steps as f32).min(1.0);
         self.initial_budget * left
+    }
+
+    /// Probability that the human watches the episode starting in `ctx`.
+    pub fn watch_probability(&self, ctx: &HumanContext) -> f32 {
+        if !self.enabled {
+            return 0.0;
+        }
+        match self.mode {
+            HumanMode::Fading => self.budget(ctx.online_steps),
+            HumanMode::Adaptive if ctx.human_steps >= self.budget_steps => 0.0,
+            HumanMode::Adaptive if ctx.recent_episodes == 0 => self.initial_budget,
+            HumanMode::Adaptive => ctx.recent_failures as f32 / ctx.recent_episodes as f32,
+        }
     }
 }
 
@@ -119,8 +193,8 @@ impl SimulatedHuman {
     }
 
     /// Starts an episode; draws whether the human watches it.
-    pub fn begin_episode<R: Rng>(&mut self, online_steps: u64, rng: &mut R) {
-        let p = self.cfg.budget(online_steps);
+    pub fn begin_episode<R: Rng>(&mut self, ctx: &HumanContext, rng: &mut R) {
+        let p = self.cfg.watch_probability(ctx);
         self.watching = p > 0.0 && rng.random::<f32>() < p;
         self.engaged = false;
         self.engaged_ticks = 0;
@@ -151,9 +225,7 @@ impl SimulatedHuman {
             self.stale += 1;
         }
         if self.engaged {
-            let (phase, _) = ScriptedExpert::plan(s, cfg);
-            let on_track = matches!(phase, Phase::Descend | Phase::Close | Phase::Lift);
-            if self.engaged_ticks >= self.cfg.min_takeover && on_track {
+            if self.engaged_ticks >= self.cfg.min_takeover && self.can_hand_back(s, cfg, p) {
                 self.engaged = false;
                 self.stale = 0;
                 self.best = p;
@@ -169,6 +241,19 @@ impl SimulatedHuman {
         }
         self.engaged_ticks += 1;
         Some(self.expert.act(s, cfg))
+    }
+
+    /// Whether the robot is where the human lets go: on track above the
+    /// cube (`fading`), or holding it lifted `hand_back_lift` of the way
+    /// (`adaptive`; progress is 3 + the lifted share once held).
+    fn can_hand_back(&self, s: &CubePickState, cfg: &CubePickConfig, progress: f32) -> bool {
+        match self.cfg.mode {
+            HumanMode::Fading => {
+                let (phase, _) = ScriptedExpert::plan(s, cfg);
+                matches!(phase, Phase::Descend | Phase::Close | Phase::Lift)
+            }
+            HumanMode::Adaptive => s.grasped && progress >= 3.0 + self.cfg.hand_back_lift,
+        }
     }
 }
 
@@ -202,24 +287,24 @@ mod tests {
         assert_eq!(off.budget(0), 0.0);
     }
 
-    #[test]
-    fn a_stuck_policy_is_taken_over_until_on_track_within_the_takeover_cap() {
-        let mut env = CubePick::new(cfg()).unwrap();
-        env.reset(2).unwrap();
-        let hc = HumanConfig::default();
+    /// An idle policy watched from the start of `env`'s episode: (tick,
+    /// progress, grasped) at each change of who acts.
+    fn switches_over_an_idle_policy(
+        hc: &HumanConfig,
+        env: &mut CubePick,
+    ) -> Vec<(usize, f32, bool)> {
         let mut human = SimulatedHuman::new(hc.clone(), 1).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        human.begin_episode(0, &mut rng);
+        human.begin_episode(&HumanContext::default(), &mut rng);
         assert!(human.watching());
         let idle = Action::zeros(5);
-        // (tick, progress) at each change of who acts.
         let mut switches = Vec::new();
         let mut was_human = false;
         for t in 0..100 {
             let p = progress(env.state(), env.config());
             let action = human.tick(env.state(), env.config());
             if action.is_some() != was_human {
-                switches.push((t, p));
+                switches.push((t, p, env.state().grasped));
                 was_human = action.is_some();
             }
             let tr = env.step(&action.unwrap_or_else(|| idle.clone())).unwrap();
@@ -227,6 +312,18 @@ mod tests {
                 break;
             }
         }
+        switches
+    }
+
+    #[test]
+    fn fading_a_stuck_policy_is_taken_over_until_on_track_within_the_takeover_cap() {
+        let mut env = CubePick::new(cfg()).unwrap();
+        env.reset(2).unwrap();
+        let hc = HumanConfig {
+            mode: HumanMode::Fading,
+            ..HumanConfig::default()
+        };
+        let switches = switches_over_an_idle_policy(&hc, &mut env);
         // The idle policy makes no progress: the human steps in after
         // `patience` ticks, brings the gripper down over the cube, hands back;
         // the same again once, then the cap holds.
@@ -238,7 +335,62 @@ mod tests {
             back.1 > take.1 + 0.5,
             "no progress during the takeover: {switches:?}"
         );
+        assert!(!back.2, "fading hands back before the grasp");
         assert_eq!(switches[2].0 - switches[1].0, hc.patience as usize);
+    }
+
+    #[test]
+    fn adaptive_hands_back_only_once_the_grasp_is_secure() {
+        let mut env = CubePick::new(cfg()).unwrap();
+        env.reset(2).unwrap();
+        let hc = HumanConfig::default();
+        assert_eq!(hc.mode, HumanMode::Adaptive);
+        let switches = switches_over_an_idle_policy(&hc, &mut env);
+        assert!(switches.len() >= 2, "{switches:?}");
+        let (take, back) = (switches[0], switches[1]);
+        assert_eq!(take.0, hc.patience as usize);
+        // At the hand-back the cube is held and lifted a quarter of the way.
+        assert!(back.2, "handed back without a grasp: {switches:?}");
+        assert!(back.1 >= 3.0 + hc.hand_back_lift, "{switches:?}");
+    }
+
+    #[test]
+    fn adaptive_watches_as_often_as_the_policy_failed_within_the_budget() {
+        let hc = HumanConfig::default();
+        let ctx = |episodes, failures, human_steps| HumanContext {
+            online_steps: 5_000,
+            recent_episodes: episodes,
+            recent_failures: failures,
+            human_steps,
+        };
+        assert_eq!(hc.watch_probability(&ctx(0, 0, 0)), hc.initial_budget);
+        assert!((hc.watch_probability(&ctx(10, 3, 0)) - 0.3).abs() < 1e-6);
+        assert_eq!(hc.watch_probability(&ctx(10, 0, 0)), 0.0);
+        // The clock does not matter, the spent budget does.
+        assert_eq!(hc.watch_probability(&ctx(10, 10, hc.budget_steps)), 0.0);
+        let fading = HumanConfig {
+            mode: HumanMode::Fading,
+            ..HumanConfig::default()
+        };
+        assert!((fading.watch_probability(&ctx(10, 0, 0)) - 1.0 / 6.0).abs() < 1e-6);
+        let off = HumanConfig {
+            enabled: false,
+            ..HumanConfig::default()
+        };
+        assert_eq!(off.watch_probability(&ctx(10, 10, 0)), 0.0);
+        // Watching is drawn with that probability.
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut human = SimulatedHuman::new(hc.clone(), 1).unwrap();
+        let watched = (0..2000)
+            .filter(|_| {
+                human.begin_episode(&ctx(10, 3, 0), &mut rng);
+                human.watching()
+            })
+            .count();
+        assert!(
+            (500..700).contains(&watched),
+            "{watched} of 2000 at p = 0.3"
+        );
     }
 
     #[test]
@@ -247,7 +399,13 @@ mod tests {
         env.reset(2).unwrap();
         let mut human = SimulatedHuman::new(HumanConfig::default(), 1).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        human.begin_episode(10_000, &mut rng);
+        let ctx = HumanContext {
+            online_steps: 100,
+            recent_episodes: 10,
+            recent_failures: 0,
+            human_steps: 0,
+        };
+        human.begin_episode(&ctx, &mut rng);
         assert!(!human.watching());
         for _ in 0..40 {
             assert!(human.tick(env.state(), env.config()).is_none());

@@ -133,6 +133,15 @@ pub enum ServerMessage {
         episode: u64,
         online_steps: u64,
         durable: u64,
+        /// What the simulated human follows (absent from older servers):
+        /// the run's last online episodes, how many of them the policy
+        /// failed, and the human steps so far.
+        #[serde(default)]
+        recent_episodes: u32,
+        #[serde(default)]
+        recent_failures: u32,
+        #[serde(default)]
+        human_steps: u64,
     },
     /// The run's online budget is spent: nothing more to do.
     Finished,

@@ -332,7 +332,7 @@ fn the_winner_is_chosen_by_one_pair_and_valued_by_another() {
     let _t = torch_lock();
     let (agent, _) = tiny_agent();
     // Make the members disagree so that the pair matters.
-    perturb(&agent, "critic_target", 0.3);
+    perturb(&agent, "critic_target", 1.0);
     let batch = tiny_batch(8);
     let y = |choose: &[i64], value: &[i64]| {
         tch::manual_seed(5);
@@ -341,7 +341,7 @@ fn the_winner_is_chosen_by_one_pair_and_valued_by_another() {
     // The value depends on the valuing pair for a fixed choosing pair ...
     assert!(max_diff(&y(&[0, 1], &[0, 1]), &y(&[0, 1], &[2, 3])) > 1e-5);
     // ... and the winner on the choosing pair for a fixed valuing pair.
-    assert!(max_diff(&y(&[0, 1], &[2, 3]), &y(&[1, 2], &[2, 3])) > 1e-7);
+    assert!(max_diff(&y(&[0, 1], &[1, 2]), &y(&[2, 3], &[1, 2])) > 1e-7);
     // Choosing and valuing with the same pair is the max of the minimum:
     // never below valuing another pair's winner with that pair.
     let biased = y(&[2, 3], &[2, 3]);

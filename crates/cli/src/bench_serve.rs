@@ -194,6 +194,7 @@ pub fn bench_schedules(online_steps: u64) -> Result<()> {
         cfg.sft.steps = 20;
         cfg.online.steps = online_steps;
         cfg.online.schedule = schedule;
+        cfg.online.updates_after_episodes = 0;
         cfg.eval.trials = 1;
         cfg.eval.every = u64::MAX / 2;
         let trainer = Trainer::open(cfg.clone(), &dir, false, false)?;

@@ -6,6 +6,7 @@ mod bench_serve;
 mod demos;
 mod media;
 mod net;
+mod qbias;
 mod train;
 
 use std::path::PathBuf;
@@ -60,6 +61,8 @@ enum Command {
     Render(media::RenderArgs),
     /// Measure throughput (env steps per second with and without cameras).
     Bench(bench::BenchArgs),
+    /// A run's TD target against the Monte-Carlo return of the same steps.
+    QBias(qbias::QBiasArgs),
     /// Report the linked libtorch and the devices it sees.
     Doctor,
 }
@@ -94,6 +97,7 @@ fn main() -> Result<()> {
         Command::CollectDemos(args) => demos::collect(&args),
         Command::Render(args) => media::render_episode(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::QBias(args) => qbias::q_bias(&args),
         Command::Doctor => {
             let info = expo_nets::torch_info();
             println!("libtorch: linked (tch 0.24, torch 2.11.0)");

@@ -112,10 +112,13 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         None => format!(", mean best progress {:.2} of 4", out.mean_progress),
         Some(_) => String::new(),
     };
+    let (lo, hi) = wilson_interval(out.successes, args.trials);
     println!(
-        "{}/{} successes ({} policy, checkpoint at {} online steps, mean length {:.1} steps{progress})",
+        "{}/{} successes (95% interval {:.1}-{:.1}%; {} policy, checkpoint at {} online steps, mean length {:.1} steps{progress})",
         out.successes,
         args.trials,
+        100.0 * lo,
+        100.0 * hi,
         if args.base_only { "base" } else { "EXPO-FT" },
         state.online_steps,
         out.mean_length,
@@ -133,4 +136,36 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The Wilson score interval (95%) of a success rate of `k` in `n` trials.
+pub fn wilson_interval(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n, z) = (k as f64, n as f64, 1.959_964);
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wilson_interval;
+
+    #[test]
+    fn the_wilson_interval_matches_its_known_values() {
+        // 98/100: 93.0-99.4%; 30/30: 88.6-100%; 0/10: 0-27.8%.
+        let (lo, hi) = wilson_interval(98, 100);
+        assert!(
+            (lo - 0.9300).abs() < 5e-4 && (hi - 0.9945).abs() < 5e-4,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson_interval(30, 30);
+        assert!((lo - 0.8865).abs() < 5e-4 && hi == 1.0, "{lo} {hi}");
+        let (lo, hi) = wilson_interval(0, 10);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 5e-4, "{lo} {hi}");
+    }
 }

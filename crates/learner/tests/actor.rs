@@ -113,10 +113,11 @@ fn sources(r: &Recorder) -> Vec<Source> {
 #[test]
 fn an_engaged_device_overrides_steps_inside_a_chunk() {
     let idle = DeviceInput::default;
-    let (r, out) = episode(
-        vec![idle(), human(0.2), human(-0.3), idle()],
-        ActorConfig::default(),
-    );
+    let finish = ActorConfig {
+        release: Release::Finish,
+        ..ActorConfig::default()
+    };
+    let (r, out) = episode(vec![idle(), human(0.2), human(-0.3), idle()], finish);
     assert_eq!(out, EpisodeOutcome::Stored);
     assert_eq!(
         &sources(&r)[..4],
@@ -126,7 +127,7 @@ fn an_engaged_device_overrides_steps_inside_a_chunk() {
     assert_eq!(r.steps[1].action.as_slice(), &[0.2, 0.0, 0.0, 0.0, -1.0]);
     assert_eq!(r.steps[2].action.as_slice(), &[-0.3, 0.0, 0.0, 0.0, -1.0]);
     assert_eq!(r.steps[3].action.as_slice(), &[0.5; 5]);
-    // No extra decision: a decision every C steps.
+    // Finishing the chunk at hand-back: a decision every C steps.
     assert!(
         r.decided_at.iter().all(|k| k % C == 0),
         "{:?}",

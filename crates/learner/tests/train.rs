@@ -28,6 +28,7 @@ fn tiny() -> TrainConfig {
     cfg.sft.steps = 3;
     cfg.online.steps = 200;
     cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
+    cfg.online.updates_after_episodes = 0;
     cfg.eval.trials = 1;
     cfg.eval.every = 40;
     let a = &mut cfg.agent;
@@ -439,4 +440,62 @@ fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
     drop(t);
     let again = Trainer::open(TrainConfig::default(), dir.path(), true, false).unwrap();
     assert_eq!(again.config().gym, cfg.gym);
+}
+
+#[test]
+fn update_rounds_start_after_the_warm_up_episodes_and_count_steps_from_there() {
+    let _torch = torch_lock();
+    for schedule in [
+        Schedule::PerEpisode { rounds: 1 },
+        Schedule::PerStep { every: 5 },
+    ] {
+        let mut cfg = tiny();
+        cfg.online.updates_after_episodes = 3;
+        cfg.online.schedule = schedule.clone();
+        let dir = tempfile::tempdir().unwrap();
+        let mut t = Trainer::open(cfg, dir.path(), false, false).unwrap();
+        t.run(Limits { episodes: Some(6) }).unwrap();
+        let from = t.state().updates_from_step.expect("rounds began");
+        let lines = metric_lines(dir.path());
+        let get = |l: &serde_json::Value, k: &str| l[k].as_u64().unwrap();
+        // None in the three warm-up episodes; the third marks the start.
+        assert!(
+            lines[..3].iter().all(|l| get(l, "updates") == 0),
+            "{schedule:?}"
+        );
+        assert_eq!(from, get(&lines[2], "online_steps"), "{schedule:?}");
+        let steps = get(&lines[5], "online_steps");
+        let want = match schedule {
+            Schedule::PerEpisode { .. } => 3,
+            _ => (steps - from) / 5,
+        };
+        assert_eq!(get(&lines[5], "updates"), want, "{schedule:?}");
+    }
+}
+
+#[test]
+fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
+    let _torch = torch_lock();
+    let mut cfg = tiny();
+    cfg.human.window = 4;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(cfg, dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(6) }).unwrap();
+    let lines = metric_lines(dir.path());
+    let recent = t.recent_outcomes();
+    let failed = |l: &serde_json::Value| {
+        !l["success"].as_bool().unwrap() || l["intervention_rate"].as_f64().unwrap() > 0.0
+    };
+    assert_eq!(recent.episodes, 4);
+    assert_eq!(
+        recent.failures as usize,
+        lines[2..].iter().filter(|l| failed(l)).count()
+    );
+    let human: f64 = lines
+        .iter()
+        .map(|l| l["intervention_rate"].as_f64().unwrap() * l["length"].as_f64().unwrap())
+        .sum();
+    assert_eq!(recent.human_steps, human.round() as u64);
+    // The first episode is watched (nothing failed yet: initial_budget 1).
+    assert!(lines[0]["watched"].as_bool().unwrap());
 }

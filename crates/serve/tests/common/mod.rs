@@ -11,6 +11,7 @@ pub fn tiny(online_steps: u64) -> TrainConfig {
     cfg.sft.steps = 2;
     cfg.online.steps = online_steps;
     cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
+    cfg.online.updates_after_episodes = 0;
     cfg.eval.trials = 1;
     cfg.eval.every = 1000;
     let a = &mut cfg.agent;

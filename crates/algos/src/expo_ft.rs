@@ -549,6 +549,45 @@ pub struct UpdateInfo {
     pub edited_share: f64,
 }
 
+/// Where one update round's wall time went, in milliseconds (see
+/// [`ExpoFt::last_round_timings`]; `expo-ft bench learner` prints them).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct RoundTimings {
+    /// Drawing minibatches from the replay and making them tensors.
+    pub assembly: f64,
+    /// Image augmentation of `s` and `s'` (critic and base batches).
+    pub augment: f64,
+    /// The TD target: encoder on `s'`, N base samples, edits, scoring.
+    pub td_target: f64,
+    /// The critic's forward: encoder on `s`, Q heads, loss.
+    pub critic_forward: f64,
+    pub critic_backward: f64,
+    /// Adam steps of encoder and heads, and the heads' Polyak update.
+    pub critic_optimiser: f64,
+    /// The base policy's flow-matching steps (forward, backward, Adam).
+    pub base: f64,
+    /// The edit and temperature steps.
+    pub edit: f64,
+}
+
+impl RoundTimings {
+    pub fn total(&self) -> f64 {
+        self.assembly
+            + self.augment
+            + self.td_target
+            + self.critic_forward
+            + self.critic_backward
+            + self.critic_optimiser
+            + self.base
+            + self.edit
+    }
+}
+
+/// Milliseconds since `t`.
+fn ms_since(t: std::time::Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
 /// What one decision returned.
 #[derive(Clone, Debug)]
 pub struct Decision {
@@ -581,6 +620,7 @@ pub struct ExpoFt {
     base_opt: Adam,
     rng: ChaCha8Rng,
     updates: u64,
+    timings: RoundTimings,
 }
 
 impl ExpoFt {
@@ -638,6 +678,7 @@ impl ExpoFt {
             base_opt,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xa6e7),
             updates: 0,
+            timings: RoundTimings::default(),
         })
     }
 
@@ -661,6 +702,11 @@ impl ExpoFt {
     /// The agent's own RNG (batch sampling, target subsets, libtorch seeds).
     pub fn rng(&mut self) -> &mut ChaCha8Rng {
         &mut self.rng
+    }
+
+    /// Where the last update round's wall time went.
+    pub fn last_round_timings(&self) -> &RoundTimings {
+        &self.timings
     }
 
     /// The networks acting reads, borrowed.
@@ -733,20 +779,30 @@ impl ExpoFt {
     /// One critic step on `batch` (already sampled); returns (loss, q mean,
     /// target mean, edited share) and the augmented observations for reuse.
     fn critic_step(&mut self, batch: &ChunkBatch) -> Result<(UpdateInfo, ObsTensors), AgentError> {
+        let t = std::time::Instant::now();
         let obs = batch.obs.augmented(&self.cfg.augment);
         let next = batch.next_obs.augmented(&self.cfg.augment);
+        self.timings.augment += ms_since(t);
+        let t = std::time::Instant::now();
         let choose = target_members(&mut self.rng, &self.cfg, self.device);
         let value = target_members(&mut self.rng, &self.cfg, self.device);
         let (target, edited_share) = self.td_target_of(batch, &next, &choose, &value)?;
+        self.timings.td_target += ms_since(t);
+        let t = std::time::Instant::now();
         let features = self.critic.features(&obs)?;
         let q = q_values(&self.critic.q, &features, &batch.actions)?;
         let loss = (&q - target.unsqueeze(0)).square().mean(Kind::Float);
+        self.timings.critic_forward += ms_since(t);
+        let t = std::time::Instant::now();
         self.encoder_opt.zero_grad();
         self.critic_opt.zero_grad();
         loss.backward();
+        self.timings.critic_backward += ms_since(t);
+        let t = std::time::Instant::now();
         self.encoder_opt.step();
         self.critic_opt.step();
         polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau_critic)?;
+        self.timings.critic_optimiser += ms_since(t);
         let info = UpdateInfo {
             critic_loss: loss.double_value(&[]),
             q_mean: q.mean(Kind::Float).double_value(&[]),
@@ -805,11 +861,14 @@ impl ExpoFt {
         F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
     {
         reseed_torch(&mut self.rng);
+        self.timings = RoundTimings::default();
         let mut sums = UpdateInfo::default();
         let mut last = None;
         for _ in 0..self.cfg.utd {
+            let t = std::time::Instant::now();
             let batch = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Critic)?
                 .to_device(self.device);
+            self.timings.assembly += ms_since(t);
             let (info, obs) = self.critic_step(&batch)?;
             sums.critic_loss += info.critic_loss;
             sums.q_mean += info.q_mean;
@@ -829,16 +888,28 @@ impl ExpoFt {
             let mut base_loss = 0.0;
             for i in 0..self.cfg.base_steps {
                 base_loss += if i == 0 && self.cfg.base_data == BaseData::All {
-                    self.base_step(&obs, &batch.base_actions)?
+                    let t = std::time::Instant::now();
+                    let loss = self.base_step(&obs, &batch.base_actions)?;
+                    self.timings.base += ms_since(t);
+                    loss
                 } else {
+                    let t = std::time::Instant::now();
                     let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?
                         .to_device(self.device);
+                    self.timings.assembly += ms_since(t);
+                    let t = std::time::Instant::now();
                     let base_obs = b.obs.augmented(&self.cfg.augment);
-                    self.base_step(&base_obs, &b.base_actions)?
+                    self.timings.augment += ms_since(t);
+                    let t = std::time::Instant::now();
+                    let loss = self.base_step(&base_obs, &b.base_actions)?;
+                    self.timings.base += ms_since(t);
+                    loss
                 };
             }
             info.base_loss = base_loss / self.cfg.base_steps as f64;
+            let t = std::time::Instant::now();
             let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs, &batch.actions)?;
+            self.timings.edit += ms_since(t);
             info.edit_loss = edit_loss;
             info.alpha = alpha;
             info.edit_entropy = entropy;

@@ -374,3 +374,31 @@ fn the_edit_step_edits_the_batchs_stored_chunk() {
     assert_eq!(loss(&zeros), loss(&zeros));
     assert_ne!(loss(&zeros), loss(&other));
 }
+
+#[test]
+fn a_round_accounts_for_its_wall_time_part_by_part() {
+    let _t = torch_lock();
+    let (mut agent, _) = tiny_agent();
+    let start = std::time::Instant::now();
+    agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+    let wall = start.elapsed().as_secs_f64() * 1e3;
+    let t = agent.last_round_timings().clone();
+    for (name, ms) in [
+        ("assembly", t.assembly),
+        ("augment", t.augment),
+        ("td_target", t.td_target),
+        ("critic_forward", t.critic_forward),
+        ("critic_backward", t.critic_backward),
+        ("critic_optimiser", t.critic_optimiser),
+        ("base", t.base),
+        ("edit", t.edit),
+    ] {
+        assert!(ms > 0.0, "{name} not measured: {t:?}");
+    }
+    assert!(t.total() <= wall, "{} ms of parts in {wall} ms", t.total());
+    // The next round starts its own account (not the sum of both).
+    let start = std::time::Instant::now();
+    agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+    let wall = start.elapsed().as_secs_f64() * 1e3;
+    assert!(agent.last_round_timings().total() <= wall);
+}

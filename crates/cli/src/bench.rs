@@ -219,10 +219,15 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         agent.act(&obs)?;
         Ok(())
     })?;
+    let mut parts = Vec::new();
     let round = time(&mut || {
         agent.update(|r, n, _| batch(r, n))?;
+        parts.push(agent.last_round_timings().clone());
         Ok(())
     })?;
+    // The parts of the median round (by total), measured inside it.
+    parts.sort_by(|a, b| a.total().total_cmp(&b.total()));
+    let p = parts[parts.len() / 2].clone();
     println!(
         "learner, default nets (critic 10x3x256 + encoder {:?}x{}, flow 3x256, edit 3x256), \
          batch {n}, two {size}x{size} cameras, {threads} libtorch threads, median of {reps}",
@@ -241,5 +246,27 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",
         agent_cfg.num_samples, agent_cfg.num_samples, agent_cfg.flow_steps
     );
+    println!("  where a round goes (median round, ms and share):");
+    for (name, ms) in [
+        ("batch assembly", p.assembly),
+        ("augmentation", p.augment),
+        (
+            "TD target (encoder s', N base samples, edits, scoring)",
+            p.td_target,
+        ),
+        (
+            "critic forward (encoder s, Q heads, loss)",
+            p.critic_forward,
+        ),
+        ("critic backward", p.critic_backward),
+        ("critic Adam + Polyak", p.critic_optimiser),
+        ("base steps (forward, backward, Adam)", p.base),
+        ("edit + temperature steps", p.edit),
+    ] {
+        println!(
+            "    {name:<56} {ms:>8.1}  {:>5.1}%",
+            100.0 * ms / p.total().max(1e-9)
+        );
+    }
     Ok(())
 }

@@ -475,10 +475,13 @@ impl Trainer {
         self.state.wall_s + self.started.elapsed().as_secs_f64()
     }
 
+    /// A line for the person running this: above the progress bar, or on
+    /// stderr where there is no bar or it is hidden (output to a file or a
+    /// pipe, where indicatif drops `println`).
     fn say(&self, msg: String) {
         match &self.bar {
-            Some(bar) => bar.println(msg),
-            None => eprintln!("{msg}"),
+            Some(bar) if !bar.is_hidden() => bar.println(msg),
+            _ => eprintln!("{msg}"),
         }
     }
 

@@ -60,37 +60,46 @@ pub fn augment(images: &Tensor, cfg: &AugmentConfig) -> Tensor {
         .view([b, 2, 3])
         .to_device(device);
     let grid = Tensor::affine_grid_generator(&theta, size.as_slice(), false);
-    let mut x = images.grid_sampler(&grid, 0, 1, false);
+    let x = images.grid_sampler(&grid, 0, 1, false);
     if cfg.brightness == 0.0 && cfg.contrast == 0.0 && cfg.saturation == 0.0 {
         return x;
     }
+    let factor = |j: f64| {
+        uniform(b, 1.0 - j, 1.0 + j)
+            .view([b, 1, 1])
+            .to_device(device)
+    };
+    let bright = factor(cfg.brightness);
+    let contrast = factor(cfg.contrast);
+    let sat = factor(cfg.saturation);
+    colour_jitter(&x, &bright, &contrast, &sat)
+}
 
-    // Colour jitter: brightness b, contrast c and saturation s compose into
-    // one affine map per image, x -> A x + o with A = c b (s I + (1-s) 1 w^T)
-    // (w: the grey weights) and o = (1-c) b m, m the mean grey level of the
-    // image: one reduction, one batched 3x3 matmul and a clamp, instead of a
-    // dozen full-image passes (the same values up to float rounding:
-    // `colour_jitter_reference` below is the step-by-step form).
-    let to = |t: Tensor| t.to_device(device);
-    let bright = to(uniform(b, 1.0 - cfg.brightness, 1.0 + cfg.brightness)).view([b, 1, 1]);
-    let contrast = to(uniform(b, 1.0 - cfg.contrast, 1.0 + cfg.contrast)).view([b, 1, 1]);
-    let sat = to(uniform(b, 1.0 - cfg.saturation, 1.0 + cfg.saturation)).view([b, 1, 1]);
-    let w = to(Tensor::from_slice(&GREY).view([1, 1, 3]));
-    let (h, wd) = (size[2], size[3]);
+/// Colour jitter of `[B, 3, H, W]` images by per-image brightness,
+/// contrast and saturation factors (each `[B, 1, 1]`), then clamped to
+/// [0, 1]. The three compose into one affine map per image,
+/// x -> A x + o with A = c b (s I + (1-s) 1 w^T) (w: the grey weights) and
+/// o = (1-c) b m, m the image's mean grey level: one reduction, one batched
+/// 3x3 matmul and a clamp, instead of a dozen full-image passes (the same
+/// values up to float rounding as the step-by-step form the tests hold).
+fn colour_jitter(x: &Tensor, bright: &Tensor, contrast: &Tensor, sat: &Tensor) -> Tensor {
+    let size = x.size();
+    let (b, h, wd) = (size[0], size[2], size[3]);
+    let device = x.device();
+    let w = Tensor::from_slice(&GREY).view([1, 1, 3]).to_device(device);
     let flat = x.view([b, 3, h * wd]);
     let mean_grey = (flat
         .mean_dim([2].as_slice(), false, Kind::Float)
         .view([b, 1, 3])
         * &w)
         .sum_dim_intlist([2].as_slice(), true, Kind::Float);
-    let eye = to(Tensor::eye(3, (Kind::Float, tch::Device::Cpu))).unsqueeze(0);
-    let m: Tensor = &eye * &sat + (1.0 - &sat) * w.expand([b, 3, 3], false);
-    let a: Tensor = m * (&contrast * &bright);
-    let offset: Tensor = (1.0 - &contrast) * &bright * mean_grey;
+    let eye = Tensor::eye(3, (Kind::Float, device)).unsqueeze(0);
+    let m: Tensor = &eye * sat + (1.0 - sat) * w.expand([b, 3, 3], false);
+    let a: Tensor = m * (contrast * bright);
+    let offset: Tensor = (1.0 - contrast) * bright * mean_grey;
     let mut y: Tensor = a.bmm(&flat) + offset;
     let _ = y.clamp_(0.0, 1.0);
-    x = y.view([b, 3, h, wd]);
-    x
+    y.view([b, 3, h, wd])
 }
 
 /// Luma weights of the grey level that contrast and saturation use.
@@ -153,52 +162,46 @@ mod tests {
     }
 
     /// The colour jitter step by step (brightness, then contrast about the
-    /// mean grey level, then saturation about each pixel's grey level), with
-    /// the factors drawn in the same order as [`augment`] draws them.
-    fn colour_jitter_reference(x: &Tensor, cfg: &AugmentConfig) -> Tensor {
+    /// mean grey level, then saturation about each pixel's grey level).
+    fn colour_jitter_reference(
+        x: &Tensor,
+        bright: &Tensor,
+        contrast: &Tensor,
+        sat: &Tensor,
+    ) -> Tensor {
         let b = x.size()[0];
+        let per_image = |f: &Tensor| f.view([b, 1, 1, 1]);
         let grey = |t: &Tensor| {
             let w = Tensor::from_slice(&GREY).view([1, 3, 1, 1]);
             (t * w).sum_dim_intlist([1].as_slice(), true, Kind::Float)
         };
-        let x = x * uniform(b, 1.0 - cfg.brightness, 1.0 + cfg.brightness);
+        let x = x * per_image(bright);
         let mean = grey(&x).mean_dim([1, 2, 3].as_slice(), true, Kind::Float);
-        let x = (&x - &mean) * uniform(b, 1.0 - cfg.contrast, 1.0 + cfg.contrast) + &mean;
+        let x = (&x - &mean) * per_image(contrast) + &mean;
         let g = grey(&x);
-        let x = &g + (&x - &g) * uniform(b, 1.0 - cfg.saturation, 1.0 + cfg.saturation);
+        let x = &g + (&x - &g) * per_image(sat);
         x.clamp(0.0, 1.0)
     }
 
     #[test]
     fn the_fused_colour_jitter_is_the_step_by_step_one() {
         let x = images();
-        let cfg = AugmentConfig {
-            crop: 1.0,
-            rotation_deg: 0.0,
-            brightness: 0.3,
-            contrast: 0.3,
-            saturation: 0.3,
-            ..AugmentConfig::default()
-        };
-        // Identity geometry: the resampling leaves x as it is (to 1e-6).
-        tch::manual_seed(9);
-        let geometry_only = AugmentConfig {
-            brightness: 0.0,
-            contrast: 0.0,
-            saturation: 0.0,
-            ..cfg.clone()
-        };
-        let _ = augment(&x, &geometry_only);
-        let want = colour_jitter_reference(&x, &cfg);
-        tch::manual_seed(9);
-        let got = augment(&x, &cfg);
+        let f = |v: [f32; 4]| Tensor::from_slice(&v).view([4, 1, 1]);
+        let (bright, contrast, sat) = (
+            f([0.7, 1.0, 1.3, 1.1]),
+            f([1.25, 0.8, 1.0, 0.9]),
+            f([0.75, 1.3, 1.1, 1.0]),
+        );
+        let got = colour_jitter(&x, &bright, &contrast, &sat);
+        let want = colour_jitter_reference(&x, &bright, &contrast, &sat);
         assert!(
             max_abs(&(&got - &want)) < 1e-5,
             "{}",
-            max_abs(&(got - want))
+            max_abs(&(&got - &want))
         );
-        // The jitter did something.
-        assert!(max_abs(&(want - &x)) > 1e-2);
+        // The jitter did something, and clamped where it had to.
+        assert!(max_abs(&(&want - &x)) > 1e-2);
+        assert!(got.max().double_value(&[]) <= 1.0 && got.min().double_value(&[]) >= 0.0);
     }
 
     #[test]

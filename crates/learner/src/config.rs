@@ -212,6 +212,26 @@ mod tests {
     }
 
     #[test]
+    fn each_ablation_preset_differs_from_the_default_in_its_one_setting() {
+        let default = TrainConfig::default();
+        let fading =
+            TrainConfig::from_toml(include_str!("../../../configs/ablations/fading-human.toml"))
+                .unwrap();
+        assert_eq!(fading.human.mode, expo_sim::HumanMode::Fading);
+        let mut back = fading.clone();
+        back.human.mode = default.human.mode;
+        assert_eq!(back, default);
+        let rate = TrainConfig::from_toml(include_str!("../../../configs/ablations/rate-40.toml"))
+            .unwrap();
+        assert_eq!(rate.online.schedule, Schedule::PerStep { every: 40 });
+        assert_eq!(rate.online.updates_after_episodes, 0);
+        let mut back = rate.clone();
+        back.online.schedule = default.online.schedule.clone();
+        back.online.updates_after_episodes = default.online.updates_after_episodes;
+        assert_eq!(back, default);
+    }
+
+    #[test]
     fn the_pi05_presets_parse_with_the_papers_settings_and_read_back_equal() {
         for text in [
             include_str!("../../../configs/pi05-cube-pick.toml"),

@@ -29,6 +29,10 @@ pub struct TrainArgs {
     /// No progress bars (logs only).
     #[arg(long)]
     pub quiet: bool,
+    /// With --resume: move episode files damaged past a torn write to
+    /// replay/quarantine/ (every byte kept) and go on without them.
+    #[arg(long, requires = "resume")]
+    pub quarantine_damaged: bool,
 }
 
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -39,7 +43,30 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(seed) = args.seed {
         cfg.seed = seed;
     }
-    let mut trainer = Trainer::open(cfg, &args.out, args.resume, !args.quiet)?;
+    if args.quarantine_damaged {
+        for q in expo_learner::quarantine_damaged(&args.out)? {
+            eprintln!(
+                "quarantined episode {} ({} bytes) to {}: the run goes on without its {} \
+                 intact steps",
+                q.id,
+                q.bytes,
+                q.to.display(),
+                q.intact_steps
+            );
+        }
+    }
+    let mut trainer = match Trainer::open(cfg, &args.out, args.resume, !args.quiet) {
+        Err(e) if e.is_damaged_episode() => {
+            return Err(anyhow::Error::new(e).context(format!(
+                "the replay of {} holds a damaged episode file; nothing was changed. \
+                 `expo-ft train --out {} --resume --quarantine-damaged` moves it to \
+                 replay/quarantine/ and says how many steps that leaves out",
+                args.out.display(),
+                args.out.display()
+            )))
+        }
+        other => other?,
+    };
     let s = trainer.run(Limits {
         episodes: args.stop_after_episodes,
     })?;

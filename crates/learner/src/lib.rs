@@ -10,7 +10,9 @@ pub mod train;
 mod updater;
 
 pub use config::{Schedule, TrainConfig};
-pub use train::{evaluate, write_curves, EvalOutcome, Limits, TrainSummary, Trainer};
+pub use train::{
+    evaluate, quarantine_damaged, write_curves, EvalOutcome, Limits, TrainSummary, Trainer,
+};
 
 use thiserror::Error;
 
@@ -40,4 +42,18 @@ pub enum LearnerError {
     Buffer(#[from] expo_replay::BufferError),
     #[error(transparent)]
     Hil(#[from] expo_hil::HilError),
+}
+
+impl LearnerError {
+    /// The replay holds an episode file damaged past a torn write (see
+    /// [`train::quarantine_damaged`] for the way forward).
+    pub fn is_damaged_episode(&self) -> bool {
+        matches!(
+            self,
+            Self::Store(expo_replay::StoreError::Corrupt { .. })
+                | Self::Buffer(expo_replay::BufferError::Store(
+                    expo_replay::StoreError::Corrupt { .. }
+                ))
+        )
+    }
 }

@@ -24,7 +24,8 @@ use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord,
 };
 use expo_replay::{
-    ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, ReplayBuffer, SampleFrom, StoreHeader,
+    ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, ReplayBuffer, SampleFrom,
+    StoreHeader,
 };
 use expo_sim::{expert_episode, CubePick, ScriptedExpert};
 
@@ -355,6 +356,9 @@ impl Trainer {
         );
         let store = EpisodeStore::create_or_open(&out.join("replay"), header)?;
         let buffer = ReplayBuffer::open(store)?;
+        if existing.is_none() {
+            refuse_orphaned_run(out, &ckpt_dir, &buffer)?;
+        }
         let state = match &existing {
             Some(dir) if resume => checkpoint::load(dir, &mut agent)?,
             _ => TrainerState {
@@ -981,6 +985,48 @@ impl OpenEpisode {
             }),
         }
     }
+}
+
+/// A run directory whose checkpoint state is gone but whose online data is
+/// not (`checkpoint/` without `state.json`, or online episodes in the
+/// replay): starting over would re-run SFT and overwrite what is there.
+fn refuse_orphaned_run(
+    out: &Path,
+    ckpt_dir: &Path,
+    buffer: &ReplayBuffer,
+) -> Result<(), LearnerError> {
+    let online = buffer.num_episodes(SampleFrom::Online)
+        + buffer
+            .skipped_incomplete()
+            .iter()
+            .filter(|&&id| {
+                matches!(buffer.read_stored(id), Ok(EpisodeFile::Incomplete { meta, .. })
+                    if meta.kind == EpisodeKind::Online)
+            })
+            .count();
+    let ckpt_files = std::fs::read_dir(ckpt_dir).map_or(0, |d| d.count());
+    if online == 0 && ckpt_files == 0 {
+        return Ok(());
+    }
+    Err(LearnerError::Config(format!(
+        "{} holds {online} online episodes and a checkpoint directory of {ckpt_files} files, \
+         but no checkpoint state ({}/state.json is missing): starting over would re-run SFT \
+         and overwrite them. Restore state.json (a backup, or checkpoint.old/), or start a new \
+         run with another --out",
+        out.display(),
+        ckpt_dir.display()
+    )))
+}
+
+/// Moves damaged episode files of the run in `out` to `replay/quarantine/`
+/// (every byte kept), so that the run can resume without them; returns what
+/// was moved. A run directory without a replay has nothing to move.
+pub fn quarantine_damaged(out: &Path) -> Result<Vec<Quarantined>, LearnerError> {
+    let dir = out.join("replay");
+    if !dir.exists() {
+        return Ok(Vec::new());
+    }
+    Ok(EpisodeStore::open(&dir)?.quarantine_damaged()?)
 }
 
 /// Incomplete online episodes of remote actors, reopened so the actors can

@@ -499,3 +499,76 @@ fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
     // The first episode is watched (nothing failed yet: initial_budget 1).
     assert!(lines[0]["watched"].as_bool().unwrap());
 }
+
+/// Every file under `dir` with its bytes.
+fn snapshot(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn resume_without_the_checkpoint_state_is_refused_and_touches_no_episode() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(2) }).unwrap();
+    drop(t);
+    std::fs::remove_file(dir.path().join("checkpoint/state.json")).unwrap();
+    let replay = dir.path().join("replay");
+    let before = snapshot(&replay);
+    for resume in [true, false] {
+        let err = Trainer::open(tiny(), dir.path(), resume, false)
+            .err()
+            .expect("a run without its checkpoint state started over");
+        let msg = err.to_string();
+        assert!(msg.contains("state.json is missing"), "{msg}");
+        assert!(msg.contains("2 online episodes"), "{msg}");
+    }
+    assert_eq!(snapshot(&replay), before, "the replay changed");
+}
+
+#[test]
+fn a_damaged_episode_blocks_resume_until_quarantined_and_then_the_run_goes_on() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(2) }).unwrap();
+    drop(t);
+    let store = expo_replay::EpisodeStore::open(&dir.path().join("replay")).unwrap();
+    let last = *store.episode_ids().unwrap().last().unwrap();
+    let path = store.episode_path(last);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let n = bytes.len();
+    bytes[n - 3] ^= 0x40; // inside the End record
+    std::fs::write(&path, &bytes).unwrap();
+
+    let err = Trainer::open(tiny(), dir.path(), true, false)
+        .err()
+        .unwrap();
+    assert!(err.is_damaged_episode(), "{err}");
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        bytes,
+        "the damaged file changed"
+    );
+
+    let moved = expo_learner::quarantine_damaged(dir.path()).unwrap();
+    assert_eq!(moved.len(), 1);
+    assert_eq!(moved[0].id, last);
+    assert_eq!(std::fs::read(&moved[0].to).unwrap(), bytes);
+    assert!(moved[0].intact_steps > 0);
+    let mut t = Trainer::open(tiny(), dir.path(), true, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    assert!(t.state().online_episodes >= 2);
+}

@@ -9,5 +9,6 @@ pub use buffer::{
     BufferError, ChunkSpec, ChunkStart, ChunkTransition, EpisodeProblem, ReplayBuffer, SampleFrom,
 };
 pub use store::{
-    EpisodeFile, EpisodeStore, EpisodeWriter, StoreError, StoreHeader, FORMAT_NAME, FORMAT_VERSION,
+    EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, StoreError, StoreHeader, FORMAT_NAME,
+    FORMAT_VERSION,
 };

@@ -7,9 +7,17 @@
 //! payload is a MessagePack `Record`: one `Begin`, then `Step`s as they
 //! happen, then `End` with the final observation. `finish` fsyncs the file
 //! and the directory. A file without `End` (a crash, a killed actor) reads
-//! back as [`EpisodeFile::Incomplete`] with every intact step; a torn last
-//! record is dropped, a bad checksum before the end is an error that names
-//! the offset.
+//! back as [`EpisodeFile::Incomplete`] with every intact step.
+//!
+//! Only a *torn write* is tolerated: a tail shorter than one whole record,
+//! with no intact record after it (a crashed writer's last write). Damage
+//! anywhere else (a bad checksum, even in the last record; a length field
+//! that points past the end while whole records follow; a tail longer than
+//! any record of the file) is [`StoreError::Corrupt`], naming the offset:
+//! the file is never cut back to its intact prefix on a guess. Reopening an
+//! episode cuts a torn tail only after copying it to a `.torn` sidecar, and
+//! says so on stderr; [`EpisodeStore::quarantine`] moves a damaged file
+//! aside, keeping every byte.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, BufWriter, Read, Seek, SeekFrom, Write};
@@ -28,6 +36,7 @@ const MAX_RECORD_BYTES: u32 = 256 << 20;
 const HEADER_FILE: &str = "store.json";
 const EPISODE_DIR: &str = "episodes";
 const EPISODE_EXT: &str = "ep";
+const QUARANTINE_DIR: &str = "quarantine";
 
 #[derive(Debug, Error)]
 #[non_exhaustive]
@@ -114,6 +123,17 @@ pub enum EpisodeFile {
         /// Bytes of the intact prefix (a torn tail lies beyond it).
         valid_len: u64,
     },
+}
+
+/// A damaged episode file moved aside by [`EpisodeStore::quarantine`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Quarantined {
+    pub id: u64,
+    /// Where the file now is.
+    pub to: PathBuf,
+    pub bytes: u64,
+    /// Steps readable before the damage: what the run no longer holds.
+    pub intact_steps: usize,
 }
 
 pub struct EpisodeStore {
@@ -300,12 +320,26 @@ impl EpisodeStore {
             } => (meta, steps, valid_len),
         };
         let file = OpenOptions::new()
+            .read(true)
             .write(true)
             .open(&path)
             .map_err(io_err("open", &path))?;
-        file.set_len(valid_len)
-            .and_then(|_| file.sync_data())
-            .map_err(io_err("truncate", &path))?;
+        let len = file.metadata().map_err(io_err("stat", &path))?.len();
+        if len > valid_len {
+            let sidecar = keep_torn_tail(&path, &file, valid_len, len)?;
+            eprintln!(
+                "warning: {} ended in a torn write ({} bytes after the last intact record, \
+                 byte {valid_len}); those bytes are kept in {} and the episode goes on from \
+                 its {} intact steps",
+                path.display(),
+                len - valid_len,
+                sidecar.display(),
+                steps.len()
+            );
+            file.set_len(valid_len)
+                .and_then(|_| file.sync_data())
+                .map_err(io_err("truncate", &path))?;
+        }
         let mut file = file;
         file.seek(SeekFrom::End(0)).map_err(io_err("seek", &path))?;
         let writer = EpisodeWriter {
@@ -322,6 +356,45 @@ impl EpisodeStore {
 
     pub fn read(&self, id: u64) -> Result<EpisodeFile, StoreError> {
         read_episode_file(&self.episode_path(id))
+    }
+
+    /// Moves every damaged episode file aside (see [`Self::quarantine`]);
+    /// files that read back, complete or torn, stay.
+    pub fn quarantine_damaged(&self) -> Result<Vec<Quarantined>, StoreError> {
+        let mut moved = Vec::new();
+        for id in self.episode_ids()? {
+            match self.read(id) {
+                Ok(_) => {}
+                Err(StoreError::Corrupt { .. }) => moved.push(self.quarantine(id)?),
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(moved)
+    }
+
+    /// Moves a damaged episode file out of the way, into `quarantine/` of
+    /// the store, every byte kept; returns where it went and how many steps
+    /// it held before the damage (what leaving it out of the run loses).
+    pub fn quarantine(&self, id: u64) -> Result<Quarantined, StoreError> {
+        let path = self.episode_path(id);
+        let bytes = fs::read(&path).map_err(io_err("read", &path))?;
+        let intact_steps = intact_prefix(&bytes).steps;
+        let dir = self.dir.join(QUARANTINE_DIR);
+        fs::create_dir_all(&dir).map_err(io_err("create directory", &dir))?;
+        let name = path
+            .file_name()
+            .map(|n| n.to_os_string())
+            .unwrap_or_default();
+        let to = free_name(&dir.join(name));
+        fs::rename(&path, &to).map_err(io_err("move aside", &path))?;
+        sync_dir(&dir)?;
+        sync_dir(&self.dir.join(EPISODE_DIR))?;
+        Ok(Quarantined {
+            id,
+            to,
+            bytes: bytes.len() as u64,
+            intact_steps,
+        })
     }
 
     /// Every complete episode, ascending by id, plus the ids of incomplete ones.
@@ -440,6 +513,179 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
         .map_err(io_err("fsync directory", dir))
 }
 
+/// `path` with `.1`, `.2`, ... appended until no such file exists.
+fn free_name(path: &Path) -> PathBuf {
+    let mut to = path.to_path_buf();
+    let mut k = 0u32;
+    while to.exists() {
+        k += 1;
+        to = PathBuf::from(format!("{}.{k}", path.display()));
+    }
+    to
+}
+
+/// Copies `file[from..len]` to a `.torn` sidecar beside `path` (durably)
+/// before the caller cuts it off.
+fn keep_torn_tail(path: &Path, file: &File, from: u64, len: u64) -> Result<PathBuf, StoreError> {
+    let mut tail = Vec::with_capacity((len - from) as usize);
+    let mut reader = file;
+    reader
+        .seek(SeekFrom::Start(from))
+        .and_then(|_| reader.read_to_end(&mut tail))
+        .map_err(io_err("read the torn tail of", path))?;
+    let sidecar = free_name(&PathBuf::from(format!("{}.torn", path.display())));
+    let mut f = File::create(&sidecar).map_err(io_err("create", &sidecar))?;
+    f.write_all(&tail)
+        .and_then(|_| f.sync_all())
+        .map_err(io_err("write", &sidecar))?;
+    if let Some(dir) = sidecar.parent() {
+        sync_dir(dir)?;
+    }
+    Ok(sidecar)
+}
+
+/// A record's payload starts with its variant's name (MessagePack map of one
+/// entry: `{"Step": ...}`, `{"End": ...}`): what a whole record after a
+/// damaged one is recognised by.
+const STEP_MARK: &[u8] = b"\x81\xa4Step";
+const END_MARK: &[u8] = b"\x81\xa3End";
+
+/// The first whole, checksummed Step or End record that starts after
+/// `from`, as its frame's offset.
+fn next_intact_record(bytes: &[u8], from: usize) -> Option<usize> {
+    let mut at = from;
+    while at < bytes.len() {
+        let rest = &bytes[at..];
+        let hit = [STEP_MARK, END_MARK]
+            .iter()
+            .filter_map(|m| rest.windows(m.len()).position(|w| w == *m))
+            .min()?;
+        let payload_start = at + hit;
+        at = payload_start + 1;
+        let Some(frame) = payload_start.checked_sub(8).filter(|&f| f >= from) else {
+            continue;
+        };
+        let len = u32::from_le_bytes([
+            bytes[frame],
+            bytes[frame + 1],
+            bytes[frame + 2],
+            bytes[frame + 3],
+        ]) as usize;
+        let crc = u32::from_le_bytes([
+            bytes[frame + 4],
+            bytes[frame + 5],
+            bytes[frame + 6],
+            bytes[frame + 7],
+        ]);
+        if let Some(payload) = bytes.get(payload_start..payload_start + len) {
+            if crc32fast::hash(payload) == crc {
+                return Some(frame);
+            }
+        }
+    }
+    None
+}
+
+/// The intact records at the start of a file, read as far as they go.
+struct Prefix {
+    meta: Option<EpisodeMeta>,
+    steps: usize,
+}
+
+fn intact_prefix(bytes: &[u8]) -> Prefix {
+    let mut prefix = Prefix {
+        meta: None,
+        steps: 0,
+    };
+    let _ = walk_records(bytes, |_, record| match record {
+        Record::Begin(m) => prefix.meta = Some(m),
+        Record::Step(_) => prefix.steps += 1,
+        Record::End { .. } => {}
+    });
+    prefix
+}
+
+/// Where the walk over a file's records stopped.
+enum Walk {
+    /// Every byte read, ending on a whole record.
+    End,
+    /// A torn write at this offset: the tail after it is shorter than one
+    /// record and holds no whole record.
+    Torn(usize),
+}
+
+/// Calls `each` with every whole record in order; stops at a torn tail or
+/// at damage (an error naming the offset and the reason).
+fn walk_records(
+    bytes: &[u8],
+    mut each: impl FnMut(usize, Record),
+) -> Result<Walk, (usize, String)> {
+    let mut offset = 0usize;
+    // The largest step or end record read so far, frame included: a torn
+    // write is shorter than one record.
+    let mut largest: Option<usize> = None;
+    while offset < bytes.len() {
+        let tail = bytes.len() - offset;
+        let torn_or_damaged = |what: &str| -> Result<Walk, (usize, String)> {
+            if let Some(next) = next_intact_record(bytes, offset + 1) {
+                return Err((
+                    offset,
+                    format!("{what}, but a whole record follows at byte {next}"),
+                ));
+            }
+            if let Some(frame) = bytes.get(offset..offset + 8) {
+                let crc = u32::from_le_bytes([frame[4], frame[5], frame[6], frame[7]]);
+                if crc32fast::hash(&bytes[offset + 8..]) == crc {
+                    return Err((
+                        offset,
+                        format!(
+                            "{what}, but the {} bytes after it are the whole record",
+                            tail - 8
+                        ),
+                    ));
+                }
+            }
+            match largest {
+                // Step records differ in size by a few bytes at most.
+                Some(l) if tail > l + 64 => Err((
+                    offset,
+                    format!(
+                        "{what}, and the {tail} bytes left are more than one record \
+                         (the largest is {l} bytes): not a torn write"
+                    ),
+                )),
+                _ => Ok(Walk::Torn(offset)),
+            }
+        };
+        let Some(frame) = bytes.get(offset..offset + 8) else {
+            return torn_or_damaged("a frame header is cut short");
+        };
+        let len = u32::from_le_bytes([frame[0], frame[1], frame[2], frame[3]]);
+        let crc = u32::from_le_bytes([frame[4], frame[5], frame[6], frame[7]]);
+        if len > MAX_RECORD_BYTES {
+            return Err((offset, format!("record length {len} exceeds the limit")));
+        }
+        let start = offset + 8;
+        let end = start + len as usize;
+        let Some(payload) = bytes.get(start..end) else {
+            return torn_or_damaged(&format!(
+                "record length {len} points past the end of the file"
+            ));
+        };
+        if crc32fast::hash(payload) != crc {
+            return Err((offset, "checksum mismatch".into()));
+        }
+        let record: Record = rmp_serde::from_slice(payload)
+            .map_err(|e| (offset, format!("undecodable record: {e}")))?;
+        if !matches!(record, Record::Begin(_)) {
+            largest = Some(largest.map_or(end - offset, |l| l.max(end - offset)));
+        }
+        each(offset, record);
+        offset = end;
+    }
+    Ok(Walk::End)
+}
+
 /// Reads one episode file (see the module docs for what is tolerated).
 pub fn read_episode_file(path: &Path) -> Result<EpisodeFile, StoreError> {
     let mut bytes = Vec::new();
@@ -451,60 +697,56 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeFile, StoreError> {
         offset: offset as u64,
         reason,
     };
-    let mut offset = 0usize;
     let mut meta: Option<EpisodeMeta> = None;
     let mut steps = Vec::new();
-    while offset < bytes.len() {
-        let Some(frame) = bytes.get(offset..offset + 8) else {
-            break; // torn frame header at the tail
+    let mut end: Option<Observation> = None;
+    // The first record out of the order Begin, Step..., End, with its
+    // offset (the walk reads on; the first violation is what is reported).
+    let mut order: Option<(usize, &str)> = None;
+    let walk = walk_records(&bytes, |offset, record| {
+        if order.is_some() {
+            return;
+        }
+        let bad = match (record, meta.is_some(), end.is_some()) {
+            (_, _, true) => "data after the end record",
+            (Record::Begin(m), false, _) => {
+                meta = Some(m);
+                return;
+            }
+            (Record::Step(s), true, _) => {
+                steps.push(*s);
+                return;
+            }
+            (Record::End { final_observation }, true, _) => {
+                end = Some(final_observation);
+                return;
+            }
+            (_, false, _) => "first record is not Begin",
+            (Record::Begin(_), true, _) => "second Begin record",
         };
-        let len = u32::from_le_bytes([frame[0], frame[1], frame[2], frame[3]]);
-        let crc = u32::from_le_bytes([frame[4], frame[5], frame[6], frame[7]]);
-        if len > MAX_RECORD_BYTES {
-            return Err(corrupt(
-                offset,
-                format!("record length {len} exceeds the limit"),
-            ));
-        }
-        let start = offset + 8;
-        let Some(payload) = bytes.get(start..start + len as usize) else {
-            break; // torn payload at the tail
-        };
-        if crc32fast::hash(payload) != crc {
-            let at_tail = start + len as usize == bytes.len();
-            if at_tail {
-                break; // a torn final write
-            }
-            return Err(corrupt(offset, "checksum mismatch".into()));
-        }
-        let record: Record = rmp_serde::from_slice(payload)
-            .map_err(|e| corrupt(offset, format!("undecodable record: {e}")))?;
-        match (record, &meta) {
-            (Record::Begin(m), None) => meta = Some(m),
-            (Record::Step(s), Some(_)) => steps.push(*s),
-            (Record::End { final_observation }, Some(m)) => {
-                if start + len as usize != bytes.len() {
-                    return Err(corrupt(offset, "data after the end record".into()));
-                }
-                return Ok(EpisodeFile::Complete(Episode {
-                    meta: m.clone(),
-                    steps,
-                    final_observation,
-                }));
-            }
-            (_, None) => return Err(corrupt(offset, "first record is not Begin".into())),
-            (Record::Begin(_), Some(_)) => {
-                return Err(corrupt(offset, "second Begin record".into()))
-            }
-        }
-        offset = start + len as usize;
+        order = Some((offset, bad));
+    });
+    let walk = walk.map_err(|(offset, reason)| corrupt(offset, reason))?;
+    if let Some((offset, reason)) = order {
+        return Err(corrupt(offset, reason.into()));
     }
-    match meta {
-        Some(meta) => Ok(EpisodeFile::Incomplete {
+    let Some(meta) = meta else {
+        return Err(corrupt(0, "no Begin record".into()));
+    };
+    match (end, walk) {
+        (Some(final_observation), Walk::End) => Ok(EpisodeFile::Complete(Episode {
             meta,
             steps,
-            valid_len: offset as u64,
+            final_observation,
+        })),
+        (Some(_), Walk::Torn(offset)) => Err(corrupt(offset, "data after the end record".into())),
+        (None, walk) => Ok(EpisodeFile::Incomplete {
+            meta,
+            steps,
+            valid_len: match walk {
+                Walk::End => bytes.len() as u64,
+                Walk::Torn(offset) => offset as u64,
+            },
         }),
-        None => Err(corrupt(0, "no Begin record".into())),
     }
 }

@@ -244,3 +244,155 @@ fn an_unfinished_episode_is_continued_after_its_torn_tail_and_a_complete_one_is_
     let err = store.reopen(0).err().unwrap();
     assert!(matches!(err, StoreError::Exists { id: 0, .. }), "{err}");
 }
+
+/// Offsets of every record frame in an episode file.
+fn frames(bytes: &[u8]) -> Vec<usize> {
+    let mut at = 0;
+    let mut out = Vec::new();
+    while at < bytes.len() {
+        out.push(at);
+        let len = u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+        at += 8 + len;
+    }
+    out
+}
+
+/// A complete episode file and an unfinished one (no End record), as bytes.
+fn written_files(dir: &std::path::Path) -> (EpisodeStore, Vec<u8>, Vec<u8>) {
+    let store = EpisodeStore::create_or_open(dir, header()).unwrap();
+    store.write_episode(&episode(0, 4)).unwrap();
+    let e = episode(1, 4);
+    let mut w = store.begin(e.meta.clone()).unwrap();
+    for s in &e.steps[..3] {
+        w.append(s).unwrap();
+    }
+    w.sync().unwrap();
+    drop(w);
+    let complete = std::fs::read(store.episode_path(0)).unwrap();
+    let open = std::fs::read(store.episode_path(1)).unwrap();
+    (store, complete, open)
+}
+
+#[test]
+fn any_flipped_bit_in_any_record_is_corruption_and_reopening_cuts_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, complete, open) = written_files(dir.path());
+    assert_eq!(frames(&complete).len(), 6, "Begin, 4 Steps, End");
+    for (id, original) in [(0u64, &complete), (1, &open)] {
+        let path = store.episode_path(id);
+        // Every byte of every record: frame header (length, checksum) and
+        // payload, low bit and high bit.
+        for at in 0..original.len() {
+            for bit in [0x01u8, 0x80] {
+                let mut bytes = original.clone();
+                bytes[at] ^= bit;
+                std::fs::write(&path, &bytes).unwrap();
+                let err = match store.read(id) {
+                    Err(e) => e,
+                    Ok(_) => panic!("episode {id}: bit {bit:#x} of byte {at} flipped, read back"),
+                };
+                assert!(
+                    matches!(err, StoreError::Corrupt { .. }),
+                    "byte {at}: {err}"
+                );
+                if id == 1 {
+                    assert!(store.reopen(id).is_err(), "byte {at}: reopened");
+                    assert_eq!(
+                        std::fs::read(&path).unwrap(),
+                        bytes,
+                        "byte {at}: file changed"
+                    );
+                }
+            }
+        }
+        std::fs::write(&path, original).unwrap();
+    }
+}
+
+#[test]
+fn a_length_that_points_past_the_end_is_corruption_wherever_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _, open) = written_files(dir.path());
+    let path = store.episode_path(1);
+    for frame in frames(&open) {
+        let mut bytes = open.clone();
+        let past = (open.len() - frame) as u32 + 1000;
+        bytes[frame..frame + 4].copy_from_slice(&past.to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let err = store.read(1).err().expect("damaged length read back");
+        assert!(err.to_string().contains("points past the end"), "{err}");
+        assert!(store.reopen(1).is_err());
+        assert_eq!(std::fs::read(&path).unwrap(), bytes, "reopen cut bytes");
+    }
+}
+
+#[test]
+fn a_torn_write_at_any_point_of_the_last_record_keeps_every_intact_step_and_every_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _, open) = written_files(dir.path());
+    let e = episode(1, 4);
+    let path = store.episode_path(1);
+    let last = *frames(&open).last().unwrap();
+    // The last step record's write torn after k of its bytes.
+    for k in (1..open.len() - last).step_by(37).chain([1, 4, 7, 8, 9]) {
+        let cut = last + k;
+        std::fs::write(&path, &open[..cut]).unwrap();
+        match store.read(1).unwrap() {
+            EpisodeFile::Incomplete {
+                steps, valid_len, ..
+            } => {
+                assert_eq!(steps, e.steps[..2], "cut at {cut}");
+                assert_eq!(valid_len, last as u64);
+            }
+            EpisodeFile::Complete(_) => panic!("torn file read back complete"),
+        }
+        let (w, _, steps) = store.reopen(1).unwrap();
+        drop(w);
+        assert_eq!(steps.len(), 2);
+        let sidecar = format!("{}.torn", path.display());
+        let kept = std::fs::read(&sidecar).unwrap();
+        let now = std::fs::read(&path).unwrap();
+        assert_eq!(
+            [now, kept].concat(),
+            open[..cut],
+            "cut at {cut}: bytes lost"
+        );
+        std::fs::remove_file(&sidecar).unwrap();
+    }
+}
+
+#[test]
+fn a_second_cut_keeps_the_first_sidecar() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _, open) = written_files(dir.path());
+    let path = store.episode_path(1);
+    for _ in 0..2 {
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes.extend_from_slice(&[9, 0, 0, 0, 1]);
+        std::fs::write(&path, &bytes).unwrap();
+        drop(store.reopen(1).unwrap());
+    }
+    assert_eq!(std::fs::read(&path).unwrap(), open);
+    let first = std::fs::read(format!("{}.torn", path.display())).unwrap();
+    let second = std::fs::read(format!("{}.torn.1", path.display())).unwrap();
+    assert_eq!((first.len(), second.len()), (5, 5));
+}
+
+#[test]
+fn quarantine_moves_a_damaged_file_aside_whole_and_counts_what_it_held() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, complete, _) = written_files(dir.path());
+    let mut bytes = complete.clone();
+    let frames = frames(&complete);
+    bytes[frames[3] + 20] ^= 0x10; // inside the third step
+    std::fs::write(store.episode_path(0), &bytes).unwrap();
+    assert!(store.load_complete().is_err());
+    let q = store.quarantine(0).unwrap();
+    assert_eq!(q.intact_steps, 2);
+    assert_eq!(q.bytes, bytes.len() as u64);
+    assert_eq!(std::fs::read(&q.to).unwrap(), bytes);
+    assert!(!store.episode_path(0).exists());
+    let (complete, incomplete) = store.load_complete().unwrap();
+    assert!(complete.is_empty());
+    assert_eq!(incomplete, vec![1]);
+}

@@ -1121,7 +1121,7 @@ impl ActingNets<'_> {
             let features = self.critic.features(&t)?;
             let choice = self.otf(&features, &base, members)?;
             Ok(Decision {
-                chunk: Vec::<f32>::try_from(&choice.chunk.view([-1]))?,
+                chunk: finite_chunk(Vec::<f32>::try_from(&choice.chunk.view([-1]))?)?,
                 edited: choice.edited.double_value(&[0]) > 0.5,
                 q: choice.value.double_value(&[0]) as f32,
             })
@@ -1133,8 +1133,21 @@ impl ActingNets<'_> {
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         tch::no_grad(|| {
             let chunk = self.base.propose(&t, 1, c, self.cfg.flow_steps, a)?;
-            Ok(Vec::<f32>::try_from(&chunk.view([-1]))?)
+            finite_chunk(Vec::<f32>::try_from(&chunk.view([-1]))?)
         })
+    }
+}
+
+/// A chunk to act on, refused if any of its values is NaN or infinite.
+fn finite_chunk(chunk: Vec<f32>) -> Result<Vec<f32>, AgentError> {
+    match chunk.iter().position(|x| !x.is_finite()) {
+        None => Ok(chunk),
+        Some(i) => Err(AgentError::NonFinite(format!(
+            "the policy's chunk holds {} at value {i} of {} (a diverged or damaged policy); \
+             it is not acted on",
+            chunk[i],
+            chunk.len()
+        ))),
     }
 }
 

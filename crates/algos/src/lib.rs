@@ -21,4 +21,8 @@ pub enum AgentError {
     Buffer(#[from] expo_replay::BufferError),
     #[error(transparent)]
     Spec(#[from] expo_core::SpecError),
+    /// The networks produced NaN or infinite values where a robot would
+    /// act on them (a diverged run, a damaged checkpoint): nothing is sent.
+    #[error("non-finite output: {0}")]
+    NonFinite(String),
 }

@@ -8,8 +8,13 @@
 //! `critic_target.safetensors` (its Q heads and their Polyak copy),
 //! `edit.safetensors`, `temperature.safetensors`, `base.safetensors`,
 //! `optimizers.safetensors` (keys `<optimiser>/m.<var>`, `<optimiser>/v.<var>`),
-//! `state.json` (agent counters and RNG, optimiser step counts, trainer state)
-//! and `config.toml` (the run's config).
+//! `state.json` (agent counters and RNG, optimiser step counts, trainer state,
+//! and the CRC-32 of every tensor file) and `config.toml` (the run's config).
+//!
+//! Every file is fsynced, then the directory, then the swap's parent. A
+//! checkpoint loads only if each tensor file matches its checksum and every
+//! tensor is finite: a damaged or diverged checkpoint is refused by name,
+//! never served.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -33,6 +38,10 @@ struct StateFile {
     agent: AgentCounters,
     optimizer_steps: BTreeMap<String, u64>,
     trainer: TrainerState,
+    /// CRC-32 of each tensor file, by file name (absent in checkpoints
+    /// written before checksums were kept: those load unchecked).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    checksums: BTreeMap<String, u32>,
 }
 
 fn io(what: String) -> impl FnOnce(std::io::Error) -> LearnerError {
@@ -55,25 +64,31 @@ pub fn save(
         fs::remove_dir_all(&tmp).map_err(io(format!("remove {}", tmp.display())))?;
     }
     fs::create_dir_all(&tmp).map_err(io(format!("create {}", tmp.display())))?;
+    let mut checksums = BTreeMap::new();
     for (name, vs) in agent.var_stores() {
-        let path = tmp.join(format!("{name}.safetensors"));
+        let file = format!("{name}.safetensors");
+        let path = tmp.join(&file);
         vs.save(&path)
             .map_err(torch(format!("save {}", path.display())))?;
+        checksums.insert(file, sync_and_checksum(&path)?);
     }
     let (tensors, optimizer_steps) = optimizer_tensors(agent);
     let named: Vec<(String, Tensor)> = tensors.into_iter().collect();
-    let path = tmp.join("optimizers.safetensors");
+    let path = tmp.join(OPTIMIZERS_FILE);
     Tensor::write_safetensors(&named, &path).map_err(torch(format!("save {}", path.display())))?;
+    checksums.insert(OPTIMIZERS_FILE.into(), sync_and_checksum(&path)?);
     let state = StateFile {
         version: CHECKPOINT_VERSION,
         agent: agent.counters(),
         optimizer_steps,
         trainer: trainer.clone(),
+        checksums,
     };
     let json =
         serde_json::to_vec_pretty(&state).map_err(|e| LearnerError::Checkpoint(e.to_string()))?;
     write_synced(&tmp.join("state.json"), &json)?;
     write_synced(&tmp.join("config.toml"), config.to_toml()?.as_bytes())?;
+    sync_dir(&tmp)?;
     // Swap: the old checkpoint survives until the new one is complete.
     let old = dir.with_extension("old");
     if old.exists() {
@@ -83,10 +98,73 @@ pub fn save(
         fs::rename(dir, &old).map_err(io(format!("move {} aside", dir.display())))?;
     }
     fs::rename(&tmp, dir).map_err(io(format!("move checkpoint into {}", dir.display())))?;
+    if let Some(parent) = dir.parent() {
+        sync_dir(parent)?;
+    }
     if old.exists() {
         fs::remove_dir_all(&old).map_err(io(format!("remove {}", old.display())))?;
     }
     Ok(())
+}
+
+const OPTIMIZERS_FILE: &str = "optimizers.safetensors";
+
+/// Fsyncs a written file and returns the CRC-32 of its bytes.
+fn sync_and_checksum(path: &Path) -> Result<u32, LearnerError> {
+    let f = fs::File::open(path).map_err(io(format!("open {}", path.display())))?;
+    f.sync_all()
+        .map_err(io(format!("fsync {}", path.display())))?;
+    checksum(path)
+}
+
+fn checksum(path: &Path) -> Result<u32, LearnerError> {
+    let bytes = fs::read(path).map_err(io(format!("read {}", path.display())))?;
+    Ok(crc32fast::hash(&bytes))
+}
+
+fn sync_dir(dir: &Path) -> Result<(), LearnerError> {
+    fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io(format!("fsync directory {}", dir.display())))
+}
+
+/// Refuses a tensor file whose bytes differ from the checksum `state.json`
+/// holds for it.
+fn verify(dir: &Path, file: &str, state: &StateFile) -> Result<(), LearnerError> {
+    if state.checksums.is_empty() {
+        return Ok(());
+    }
+    let path = dir.join(file);
+    let Some(&want) = state.checksums.get(file) else {
+        return Err(LearnerError::Checkpoint(format!(
+            "{}/state.json holds no checksum for {file}",
+            dir.display()
+        )));
+    };
+    let got = checksum(&path)?;
+    if got != want {
+        return Err(LearnerError::Checkpoint(format!(
+            "{} is damaged: CRC-32 {got:08x}, state.json says {want:08x}; refusing to load it",
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses a tensor holding NaN or infinite values.
+fn check_finite(file: &Path, name: &str, t: &Tensor) -> Result<(), LearnerError> {
+    if !t.is_floating_point() {
+        return Ok(());
+    }
+    let finite = t.isfinite().all().int64_value(&[]) != 0;
+    if finite {
+        return Ok(());
+    }
+    Err(LearnerError::Checkpoint(format!(
+        "{}: tensor {name} holds NaN or infinite values (a diverged run or a damaged \
+         file); refusing to load it",
+        file.display()
+    )))
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), LearnerError> {
@@ -127,13 +205,22 @@ pub fn load(dir: &Path, agent: &mut ExpoFt) -> Result<TrainerState, LearnerError
         )));
     }
     for (name, vs) in agent.var_stores_mut() {
-        let path = dir.join(format!("{name}.safetensors"));
+        let file = format!("{name}.safetensors");
+        verify(dir, &file, &state)?;
+        let path = dir.join(&file);
         vs.load(&path)
             .map_err(torch(format!("load {}", path.display())))?;
+        for (k, t) in vs.variables() {
+            check_finite(&path, &k, &t)?;
+        }
     }
-    let path = dir.join("optimizers.safetensors");
+    verify(dir, OPTIMIZERS_FILE, &state)?;
+    let path = dir.join(OPTIMIZERS_FILE);
     let named =
         Tensor::read_safetensors(&path).map_err(torch(format!("load {}", path.display())))?;
+    for (k, t) in &named {
+        check_finite(&path, k, t)?;
+    }
     let mut per: BTreeMap<String, BTreeMap<String, Tensor>> = BTreeMap::new();
     for (key, t) in named {
         let Some((opt, rest)) = key.split_once('/') else {

@@ -572,3 +572,53 @@ fn a_damaged_episode_blocks_resume_until_quarantined_and_then_the_run_goes_on() 
     t.run(Limits { episodes: Some(1) }).unwrap();
     assert!(t.state().online_episodes >= 2);
 }
+
+#[test]
+fn a_damaged_or_non_finite_checkpoint_is_refused_by_name() {
+    let _torch = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::open(tiny(), dir.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let fresh = || {
+        let cfg = tiny();
+        let env = CubePick::new(cfg.task.clone()).unwrap();
+        let layout = Layout::new(env.observation_spec(), env.action_spec());
+        ExpoFt::new(cfg.agent.clone(), layout, 7, tch::Device::Cpu).unwrap()
+    };
+    assert!(checkpoint::load(&ckpt, &mut fresh()).is_ok());
+
+    // One flipped byte in a tensor file: the checksum refuses it.
+    let file = ckpt.join("critic.safetensors");
+    let good = std::fs::read(&file).unwrap();
+    let mut bad = good.clone();
+    let n = bad.len();
+    bad[n - 5] ^= 0x01;
+    std::fs::write(&file, &bad).unwrap();
+    let err = checkpoint::load(&ckpt, &mut fresh()).err().unwrap();
+    assert!(
+        err.to_string().contains("critic.safetensors is damaged"),
+        "{err}"
+    );
+    std::fs::write(&file, &good).unwrap();
+
+    // A diverged agent's checkpoint (checksums consistent, values NaN).
+    let other = tempfile::tempdir().unwrap();
+    let agent = fresh();
+    let (_, vs) = agent.var_stores()[3]; // the edit policy
+    let (name, w) = vs.variables().into_iter().next().unwrap();
+    tch::no_grad(|| {
+        let _ = w.view([-1]).get(0).fill_(f64::NAN);
+    });
+    let state = t.state().clone();
+    checkpoint::save(&other.path().join("checkpoint"), &agent, &state, &tiny()).unwrap();
+    let err = checkpoint::load(&other.path().join("checkpoint"), &mut fresh())
+        .err()
+        .unwrap();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("edit.safetensors") && msg.contains(&name),
+        "{msg}"
+    );
+    assert!(msg.contains("NaN or infinite"), "{msg}");
+}

@@ -280,6 +280,9 @@ impl EpisodeStore {
                     source: e,
                 },
             })?;
+        // The file's directory entry is durable before any of its steps is
+        // acknowledged (a sync of the file alone does not make the name so).
+        sync_dir(&self.dir.join(EPISODE_DIR))?;
         let mut writer = EpisodeWriter {
             file: BufWriter::new(file),
             path,

@@ -732,7 +732,11 @@ fn learner_thread(
         };
         match job {
             Job::Decide { obs, reply } => {
-                let _ = reply.send(trainer.decide(&obs).map_err(|e| e.to_string()));
+                let decision = trainer.decide(&obs).map_err(|e| e.to_string());
+                if let Err(e) = &decision {
+                    eprintln!("decision refused: {e}");
+                }
+                let _ = reply.send(decision);
             }
             Job::Hello {
                 actor,

@@ -792,3 +792,68 @@ fn a_remote_actor_discards_an_episode_and_the_server_keeps_nothing_of_it() {
         .sum();
     assert_eq!(state["trainer"]["online_steps"].as_u64(), Some(stored));
 }
+
+#[test]
+fn a_diverged_policy_answers_with_an_error_never_with_non_finite_actions() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    start(&cfg, dir.path(), |_| {}).stop(); // demos, SFT, checkpoint
+    let trainer = Trainer::open(cfg.clone(), dir.path(), true, false).unwrap();
+    {
+        // The base policy diverges: every chunk it proposes is NaN.
+        let agent = trainer.agent();
+        let (name, vs) = agent.var_stores()[5];
+        assert_eq!(name, "base");
+        tch::no_grad(|| {
+            for (_, w) in vs.variables() {
+                let _ = w.shallow_clone().fill_(f64::NAN);
+            }
+        });
+    }
+    let mut opts = ServeOptions::loopback(0);
+    opts.dead_after = Duration::from_secs(2);
+    let server = Server::bind(trainer, opts).unwrap();
+    let handle = server.handle().unwrap();
+    let thread = std::thread::spawn(move || server.run());
+    let s = Running {
+        addr: handle.addr,
+        handle,
+        thread,
+    };
+    let (steps, _) = sim_steps(&cfg, 1);
+    // The openpi route: a text error, not rows of NaN.
+    let mut ws = raw(s.addr, "/", None).unwrap();
+    assert!(
+        matches!(recv(&mut ws), Message::Binary(_)),
+        "metadata first"
+    );
+    let keys = ObservationKeys::cube_pick();
+    let obs = openpi::observation_to_value(&steps[0].observation, &keys, Some("pick")).unwrap();
+    ws.send(Message::binary(openpi::encode_value(&obs)))
+        .unwrap();
+    match recv(&mut ws) {
+        Message::Text(t) => assert!(t.contains("non-finite"), "{t}"),
+        Message::Binary(b) => panic!(
+            "actions served: {:?}",
+            openpi::actions_from_reply(&openpi::decode_frame(&b, 1 << 20).unwrap())
+        ),
+        other => panic!("expected a text error, got {other:?}"),
+    }
+    drop(ws);
+    // The actor route: an error reply, not a chunk.
+    let mut ws = raw(s.addr, "/actor", None).unwrap();
+    hello(&mut ws, &cfg, "sim-0");
+    let r = ask(
+        &mut ws,
+        &ActorMessage::ChunkRequest {
+            id: 1,
+            observation: steps[0].observation.clone(),
+        },
+    );
+    let (code, msg, _) = error_code(&r).unwrap_or_else(|| panic!("chunk served: {r:?}"));
+    assert_eq!(code, ErrorCode::Internal);
+    assert!(msg.contains("non-finite"), "{msg}");
+    drop(ws);
+    s.stop();
+}

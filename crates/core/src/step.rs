@@ -54,6 +54,11 @@ pub struct EpisodeMeta {
 pub struct ActorEpisode {
     pub actor: String,
     pub episode: u64,
+    /// The actor process's session (drawn at its start): only the session
+    /// that began an episode may continue it. Absent from files written
+    /// before sessions were kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session: Option<u64>,
 }
 
 /// A finished episode: its steps plus the observation after the last step

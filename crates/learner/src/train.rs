@@ -305,6 +305,8 @@ pub struct Trainer {
     last_update: Option<UpdateInfo>,
     /// Online episodes being recorded, by actor name.
     open: BTreeMap<String, OpenEpisode>,
+    /// The live session of each remote actor that said hello.
+    sessions: BTreeMap<String, u64>,
     /// Limits of this process's `run`.
     limits: Limits,
     episodes_here: u64,
@@ -422,6 +424,7 @@ impl Trainer {
             bar,
             last_update: None,
             open,
+            sessions: BTreeMap::new(),
             limits: Limits::default(),
             episodes_here: 0,
             _run_lock: run_lock,
@@ -966,6 +969,8 @@ pub const LOCAL_ACTOR: &str = "local";
 struct OpenEpisode {
     task: String,
     actor_episode: Option<u64>,
+    /// The actor session that began it (remote actors).
+    session: Option<u64>,
     seed: u64,
     id: Option<u64>,
     writer: Option<EpisodeWriter>,
@@ -982,6 +987,7 @@ impl OpenEpisode {
             actor: self.actor_episode.map(|episode| ActorEpisode {
                 actor: actor.to_string(),
                 episode,
+                session: self.session,
             }),
         }
     }
@@ -1055,6 +1061,7 @@ fn reopen_remote_episodes(
             OpenEpisode {
                 task: meta.task.clone(),
                 actor_episode: Some(actor.episode),
+                session: actor.session,
                 seed: meta.seed,
                 id: Some(id),
                 writer: Some(writer),
@@ -1063,6 +1070,15 @@ fn reopen_remote_episodes(
         );
     }
     Ok(open)
+}
+
+/// What [`Trainer::begin_session`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SessionStart {
+    /// The store id of an episode another session left open, now stored
+    /// as cut short.
+    pub closed: Option<u64>,
+    pub next_episode: u64,
 }
 
 /// After a crash: remote actors' steps acknowledged since the checkpoint
@@ -1105,11 +1121,13 @@ impl Trainer {
         if self.open.contains_key(actor) {
             self.close_truncated(actor)?;
         }
+        let session = actor_episode.and(self.sessions.get(actor).copied());
         self.open.insert(
             actor.to_string(),
             OpenEpisode {
                 task: self.task.clone(),
                 actor_episode,
+                session,
                 seed,
                 id: None,
                 writer: None,
@@ -1150,6 +1168,62 @@ impl Trainer {
                 .count() as u32,
             human_steps: online.iter().map(|e| human(e) as u64).sum(),
         }
+    }
+
+    /// A remote actor said hello from `session`. Its open episode, if
+    /// another session began it, is closed as cut short (a new process
+    /// never continues an old one's rollout). Returns that episode's store
+    /// id, if one was stored, and the number the actor goes on from.
+    pub fn begin_session(
+        &mut self,
+        actor: &str,
+        session: Option<u64>,
+    ) -> Result<SessionStart, LearnerError> {
+        match session {
+            Some(s) => self.sessions.insert(actor.to_string(), s),
+            None => self.sessions.remove(actor),
+        };
+        let other_session = self
+            .open
+            .get(actor)
+            .is_some_and(|ep| matches!((ep.session, session), (Some(a), Some(b)) if a != b));
+        let closed = if other_session {
+            self.close_truncated(actor)?
+        } else {
+            None
+        };
+        Ok(SessionStart {
+            closed,
+            next_episode: self.next_actor_episode(actor),
+        })
+    }
+
+    /// Remote actors with an episode open (reopened at start-up or live).
+    pub fn open_remote_actors(&self) -> Vec<String> {
+        self.open
+            .iter()
+            .filter(|(a, e)| a.as_str() != LOCAL_ACTOR && e.actor_episode.is_some())
+            .map(|(a, _)| a.clone())
+            .collect()
+    }
+
+    /// One past the largest episode number of `actor` the run knows of
+    /// (stored or open); 0 for a new actor.
+    pub fn next_actor_episode(&self, actor: &str) -> u64 {
+        let stored = self
+            .buffer()
+            .episodes()
+            .iter()
+            .filter_map(|e| e.meta.actor.as_ref())
+            .filter(|a| a.actor == actor)
+            .map(|a| a.episode + 1)
+            .max();
+        let open = self
+            .open
+            .get(actor)
+            .and_then(|e| e.actor_episode)
+            .map(|n| n + 1);
+        stored.max(open).unwrap_or(0)
     }
 
     /// `actor`'s open episode: its own number and the steps held.

@@ -319,7 +319,7 @@ fn a_length_that_points_past_the_end_is_corruption_wherever_it_is() {
         let past = (open.len() - frame) as u32 + 1000;
         bytes[frame..frame + 4].copy_from_slice(&past.to_le_bytes());
         std::fs::write(&path, &bytes).unwrap();
-        let err = store.read(1).err().expect("damaged length read back");
+        let err = store.read(1).expect_err("damaged length read back");
         assert!(err.to_string().contains("points past the end"), "{err}");
         assert!(store.reopen(1).is_err());
         assert_eq!(std::fs::read(&path).unwrap(), bytes, "reopen cut bytes");

@@ -17,7 +17,9 @@ use expo_algos::expo_ft::Decision;
 use expo_core::{Observation, StepRecord};
 use expo_learner::actor::{EpisodeEnd, EpisodeTicket, Link};
 use expo_learner::LearnerError;
-use expo_wire::actor::{ActorMessage, EpisodeStats, Outcome, ServerMessage, PROTOCOL_VERSION};
+use expo_wire::actor::{
+    ActorMessage, EpisodeStats, ErrorCode, Outcome, ServerMessage, PROTOCOL_VERSION,
+};
 use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
 use tungstenite::Message;
@@ -43,6 +45,9 @@ pub struct ActorOptions {
     pub reconnect_for: Duration,
     /// Actions per decision, `C` (must match the server's).
     pub replan: usize,
+    /// This process's session, drawn at start (see `Hello::session`): a
+    /// reconnect keeps it, a restarted process draws a new one.
+    pub session: u64,
 }
 
 impl ActorOptions {
@@ -58,6 +63,7 @@ impl ActorOptions {
             reply_timeout: Duration::from_secs(600),
             reconnect_for: Duration::from_secs(120),
             replan,
+            session: rand::random(),
         }
     }
 }
@@ -99,11 +105,16 @@ enum Failure {
     Conn(String),
     /// The server said no; retrying will not help.
     Refused(String),
+    /// Another live session holds the actor name: this process's own
+    /// earlier connection, until the server sees it dead, or a second
+    /// process under the same name.
+    NameInUse(String),
 }
 
 impl RemoteLink {
-    /// Connects (with backoff) and says hello. `first_episode` is the
-    /// actor's next episode number (0 for a new actor).
+    /// Connects (with backoff) and says hello. The actor's first episode
+    /// number is the larger of `first_episode` and the one the server
+    /// says it goes on from (so a restarted actor needs no flag).
     pub fn connect(opts: ActorOptions, first_episode: u64) -> Result<Self, ServeError> {
         let mut link = Self {
             opts,
@@ -125,7 +136,7 @@ impl RemoteLink {
         self.finished
     }
 
-    fn open(&self) -> Result<(Conn, Vec<(u64, u64)>), Failure> {
+    fn open(&self) -> Result<(Conn, Option<u64>), Failure> {
         let o = &self.opts;
         let base = o.url.trim_end_matches('/');
         let url = format!("{base}/actor");
@@ -171,9 +182,15 @@ impl RemoteLink {
             protocol: PROTOCOL_VERSION,
             fingerprint: o.fingerprint.clone(),
             actor: o.actor.clone(),
+            session: Some(o.session),
         };
         match roundtrip(&mut conn, &hello, o)? {
-            ServerMessage::Welcome { durable, .. } => Ok((conn, durable)),
+            ServerMessage::Welcome { next_episode, .. } => Ok((conn, next_episode)),
+            ServerMessage::Error {
+                code: ErrorCode::NameInUse,
+                message,
+                ..
+            } => Err(Failure::NameInUse(message)),
             other => Err(Failure::Refused(describe(&other))),
         }
     }
@@ -186,12 +203,24 @@ impl RemoteLink {
         let mut wait = Duration::from_millis(50);
         loop {
             match self.open() {
-                Ok((conn, _durable)) => {
+                Ok((conn, next_episode)) => {
                     self.conn = Some(conn);
                     self.reconnects += 1;
+                    if self.current.is_none() {
+                        self.next_episode = self.next_episode.max(next_episode.unwrap_or(0));
+                    }
                     break;
                 }
                 Err(Failure::Refused(m)) => return Err(ServeError::Refused(m)),
+                // The server drops a dead connection within its dead_after;
+                // past twice ours, the name is someone else's.
+                Err(Failure::NameInUse(m)) if started.elapsed() >= self.opts.dead_after * 2 => {
+                    return Err(ServeError::Refused(m))
+                }
+                Err(Failure::NameInUse(_)) => {
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(Duration::from_secs(1));
+                }
                 Err(Failure::Conn(m)) => {
                     if started.elapsed() >= self.opts.reconnect_for {
                         return Err(ServeError::Timeout {
@@ -218,7 +247,9 @@ impl RemoteLink {
                 // answered the same way.
                 Ok(ServerMessage::EpisodeStored { .. }) => {}
                 Ok(other) => return Err(ServeError::Refused(describe(&other))),
-                Err(Failure::Refused(m)) => return Err(ServeError::Refused(m)),
+                Err(Failure::Refused(m) | Failure::NameInUse(m)) => {
+                    return Err(ServeError::Refused(m))
+                }
                 Err(Failure::Conn(m)) => return Err(ServeError::WebSocket(m)),
             }
         }
@@ -272,7 +303,9 @@ impl RemoteLink {
                     )))
                 }
                 Ok(m) => return Ok(m),
-                Err(Failure::Refused(m)) => return Err(ServeError::Refused(m)),
+                Err(Failure::Refused(m) | Failure::NameInUse(m)) => {
+                    return Err(ServeError::Refused(m))
+                }
                 Err(Failure::Conn(m)) => {
                     eprintln!("actor {}: {m}; reconnecting", self.opts.actor);
                 }

@@ -84,11 +84,13 @@ enum Job {
         obs: Observation,
         reply: Sender<Result<Decision, String>>,
     },
-    /// An actor said hello: what is durable of its open episode.
+    /// An actor said hello: what is durable of its open episode and the
+    /// episode number it goes on from, or why it is refused.
     Hello {
         actor: String,
         generation: u64,
-        reply: Sender<Vec<(u64, u64)>>,
+        session: Option<u64>,
+        reply: Sender<Result<Welcomed, String>>,
     },
     Actor {
         actor: String,
@@ -229,6 +231,12 @@ impl Server {
             Err(_) => Err(ServeError::LearnerGone),
         }
     }
+}
+
+/// What the learner thread answers a hello with.
+struct Welcomed {
+    durable: Vec<(u64, u64)>,
+    next_episode: u64,
 }
 
 /// What every connection thread needs.
@@ -457,8 +465,8 @@ fn actor_route(
             break m;
         }
     };
-    let actor = match check_hello(&hello, ctx) {
-        Ok(actor) => actor,
+    let (actor, session) = match check_hello(&hello, ctx) {
+        Ok(who) => who,
         Err((code, why, reason)) => {
             send_msg(&mut conn, &ServerMessage::error(code, why, true))?;
             conn.close(reason);
@@ -472,7 +480,7 @@ fn actor_route(
         *g
     };
     eprintln!("actor {actor} connected from {peer}");
-    let result = serve_actor(&mut conn, &actor, generation, ctx, jobs, stop);
+    let result = serve_actor(&mut conn, &actor, generation, session, ctx, jobs, stop);
     let _ = jobs.send(Job::Gone {
         actor: actor.clone(),
         generation,
@@ -499,12 +507,12 @@ fn same_secret(got: &[u8], want: &[u8]) -> bool {
     diff == 0
 }
 
-/// The actor's name from a valid first message, or why it is refused:
-/// (code, message for the peer, close reason).
+/// The actor's name and session from a valid first message, or why it is
+/// refused: (code, message for the peer, close reason).
 fn check_hello(
     hello: &Message,
     ctx: &ConnCtx,
-) -> Result<String, (ErrorCode, String, &'static str)> {
+) -> Result<(String, Option<u64>), (ErrorCode, String, &'static str)> {
     let Message::Binary(b) = hello else {
         return Err((
             ErrorCode::Malformed,
@@ -517,6 +525,7 @@ fn check_hello(
             protocol,
             fingerprint,
             actor,
+            session,
         }) => {
             if protocol != PROTOCOL_VERSION {
                 let e = expo_wire::WireError::Version {
@@ -537,7 +546,7 @@ fn check_hello(
                 let e = "actor id must be 1 to 64 characters".to_string();
                 return Err((ErrorCode::Malformed, e, "actor id"));
             }
-            Ok(actor)
+            Ok((actor, session))
         }
         Ok(_) => Err((
             ErrorCode::Malformed,
@@ -552,6 +561,7 @@ fn serve_actor(
     conn: &mut Conn,
     actor: &str,
     generation: u64,
+    session: Option<u64>,
     ctx: &ConnCtx,
     jobs: &Sender<Job>,
     stop: &AtomicBool,
@@ -562,16 +572,27 @@ fn serve_actor(
     jobs.send(Job::Hello {
         actor: actor.to_string(),
         generation,
+        session,
         reply: tx,
     })
     .map_err(|_| ConnError::Other("the learner stopped".into()))?;
-    let durable = await_reply(conn, &rx, stop)?;
+    let welcomed = match await_reply(conn, &rx, stop)? {
+        Ok(w) => w,
+        Err(why) => {
+            // Fatal: the connection ends here.
+            return send_msg(
+                conn,
+                &ServerMessage::error(ErrorCode::NameInUse, &why, true),
+            );
+        }
+    };
     send_msg(
         conn,
         &ServerMessage::Welcome {
             protocol: PROTOCOL_VERSION,
             server: format!("expo-ft {}", env!("CARGO_PKG_VERSION")),
-            durable,
+            durable: welcomed.durable,
+            next_episode: Some(welcomed.next_episode),
         },
     )?;
     while !stop.load(Ordering::SeqCst) {
@@ -701,7 +722,13 @@ fn learner_thread(
 ) -> Result<(), ServeError> {
     let mut stats: BTreeMap<String, ActorStats> = BTreeMap::new();
     let mut gone: BTreeMap<String, Instant> = BTreeMap::new();
-    let mut connected: BTreeMap<String, u64> = BTreeMap::new();
+    // Live actor connections: name -> (generation, session).
+    let mut connected: BTreeMap<String, (u64, Option<u64>)> = BTreeMap::new();
+    // Episodes reopened at start-up wait for their actors like ones whose
+    // actor just vanished: closed as cut short if none comes back in time.
+    for actor in trainer.open_remote_actors() {
+        gone.insert(actor, Instant::now());
+    }
     let result = loop {
         if stop.load(Ordering::SeqCst) {
             break Ok(());
@@ -741,19 +768,48 @@ fn learner_thread(
             Job::Hello {
                 actor,
                 generation,
+                session,
                 reply,
             } => {
+                if let Some(&(_, Some(live))) = connected.get(&actor) {
+                    if session != Some(live) {
+                        let why = format!(
+                            "actor name {actor} is in use by another live session; give each \
+                             actor process its own --actor name"
+                        );
+                        eprintln!("refused a second session for actor {actor}");
+                        let _ = reply.send(Err(why));
+                        continue;
+                    }
+                }
                 gone.remove(&actor);
-                connected.insert(actor.clone(), generation);
+                connected.insert(actor.clone(), (generation, session));
+                let started = match trainer.begin_session(&actor, session) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("actor {actor}: {e}");
+                        let _ = reply.send(Err(e.to_string()));
+                        break Err(ServeError::Learner(e));
+                    }
+                };
+                if let Some(id) = started.closed {
+                    eprintln!(
+                        "actor {actor} is a new process: its earlier open episode is stored \
+                         as cut short (id {id})"
+                    );
+                }
                 let durable = trainer
                     .open_episode(&actor)
                     .and_then(|(ep, steps)| ep.map(|e| (e, steps)))
                     .into_iter()
                     .collect();
-                let _ = reply.send(durable);
+                let _ = reply.send(Ok(Welcomed {
+                    durable,
+                    next_episode: started.next_episode,
+                }));
             }
             Job::Gone { actor, generation } => {
-                if connected.get(&actor) == Some(&generation) {
+                if connected.get(&actor).map(|c| c.0) == Some(generation) {
                     connected.remove(&actor);
                     gone.insert(actor, Instant::now());
                 }

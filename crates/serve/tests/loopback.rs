@@ -110,6 +110,7 @@ fn hello(ws: &mut Ws, cfg: &TrainConfig, actor: &str) -> ServerMessage {
             protocol: PROTOCOL_VERSION,
             fingerprint: fingerprint(cfg),
             actor: actor.into(),
+            session: None,
         },
     )
 }
@@ -479,6 +480,7 @@ fn bad_input_is_named_and_other_clients_keep_being_served() {
             protocol: 99,
             fingerprint: fingerprint(&cfg),
             actor: "v".into(),
+            session: None,
         },
     );
     let (code, msg, fatal) = error_code(&r).unwrap();
@@ -494,6 +496,7 @@ fn bad_input_is_named_and_other_clients_keep_being_served() {
             protocol: PROTOCOL_VERSION,
             fingerprint: "deadbeef".into(),
             actor: "f".into(),
+            session: None,
         },
     );
     let (code, msg, _) = error_code(&r).unwrap();
@@ -855,5 +858,213 @@ fn a_diverged_policy_answers_with_an_error_never_with_non_finite_actions() {
     assert_eq!(code, ErrorCode::Internal);
     assert!(msg.contains("non-finite"), "{msg}");
     drop(ws);
+    s.stop();
+}
+
+fn hello_as(ws: &mut Ws, cfg: &TrainConfig, actor: &str, session: u64) -> ServerMessage {
+    ask(
+        ws,
+        &ActorMessage::Hello {
+            protocol: PROTOCOL_VERSION,
+            fingerprint: fingerprint(cfg),
+            actor: actor.into(),
+            session: Some(session),
+        },
+    )
+}
+
+/// Says hello as `session` until the server has let go of the actor
+/// name's earlier connection (it sees a closed socket within moments).
+fn welcomed(addr: SocketAddr, cfg: &TrainConfig, actor: &str, session: u64) -> (Ws, ServerMessage) {
+    let started = Instant::now();
+    loop {
+        let mut ws = raw(addr, "/actor", None).unwrap();
+        let m = hello_as(&mut ws, cfg, actor, session);
+        if matches!(m, ServerMessage::Welcome { .. }) {
+            return (ws, m);
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "never welcomed: {m:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn begin(ws: &mut Ws, episode: u64) -> ServerMessage {
+    ask(ws, &ActorMessage::BeginEpisode { episode, seed: 9 })
+}
+
+fn send_steps(ws: &mut Ws, episode: u64, first_seq: u64, steps: &[StepRecord]) -> ServerMessage {
+    ask(
+        ws,
+        &ActorMessage::Steps {
+            episode,
+            first_seq,
+            steps: steps.to_vec(),
+        },
+    )
+}
+
+/// Stored online episodes of `actor`: (its episode number, steps).
+fn stored_of(dir: &Path, actor: &str) -> Vec<(u64, usize)> {
+    let store = EpisodeStore::open(&dir.join("replay")).unwrap();
+    let (episodes, _) = store.load_complete().unwrap();
+    episodes
+        .iter()
+        .filter_map(|e| {
+            let a = e.meta.actor.as_ref()?;
+            (a.actor == actor).then_some((a.episode, e.len()))
+        })
+        .collect()
+}
+
+#[test]
+fn a_second_live_session_under_a_connected_name_is_refused_and_the_first_goes_on() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let (steps, last) = sim_steps(&cfg, 6);
+    let (mut first, _) = welcomed(s.addr, &cfg, "dup", 1);
+    assert!(matches!(begin(&mut first, 0), ServerMessage::Begun { .. }));
+    assert!(matches!(
+        send_steps(&mut first, 0, 0, &steps[..3]),
+        ServerMessage::Ack { durable: 3, .. }
+    ));
+    // A second process under the same name, while the first is live.
+    let mut second = raw(s.addr, "/actor", None).unwrap();
+    let r = hello_as(&mut second, &cfg, "dup", 2);
+    let (code, msg, fatal) = error_code(&r).unwrap_or_else(|| panic!("welcomed: {r:?}"));
+    assert_eq!(code, ErrorCode::NameInUse);
+    assert!(fatal && msg.contains("--actor"), "{msg}");
+    // The first goes on; everything acknowledged to it is stored, once.
+    assert!(matches!(
+        send_steps(&mut first, 0, 3, &steps[3..]),
+        ServerMessage::Ack { durable: 6, .. }
+    ));
+    let end = ask(
+        &mut first,
+        &ActorMessage::EpisodeEnd {
+            episode: 0,
+            steps: 6,
+            outcome: Outcome::Failure,
+            final_observation: last,
+            stats: EpisodeStats::default(),
+        },
+    );
+    assert!(
+        matches!(end, ServerMessage::EpisodeStored { .. }),
+        "{end:?}"
+    );
+    assert_eq!(stored_of(dir.path(), "dup"), vec![(0, 6)]);
+    drop((first, second));
+    s.stop();
+}
+
+#[test]
+fn a_restarted_actor_never_continues_the_old_processes_rollout() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let (steps, _) = sim_steps(&cfg, 5);
+    let (mut old, _) = welcomed(s.addr, &cfg, "arm", 1);
+    assert!(matches!(begin(&mut old, 0), ServerMessage::Begun { .. }));
+    send_steps(&mut old, 0, 0, &steps);
+    drop(old); // the process dies mid-episode
+               // The same process reconnecting would rejoin; a new one must not.
+    let (mut new, welcome) = welcomed(s.addr, &cfg, "arm", 2);
+    match welcome {
+        ServerMessage::Welcome {
+            durable,
+            next_episode,
+            ..
+        } => {
+            assert!(durable.is_empty(), "offered the old rollout: {durable:?}");
+            assert_eq!(next_episode, Some(1));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        stored_of(dir.path(), "arm"),
+        vec![(0, 5)],
+        "old rollout kept whole"
+    );
+    assert!(matches!(
+        begin(&mut new, 0),
+        ServerMessage::EpisodeStored { episode: 0, .. }
+    ));
+    assert!(matches!(
+        begin(&mut new, 1),
+        ServerMessage::Begun { durable: 0, .. }
+    ));
+    drop(new);
+    s.stop();
+}
+
+#[test]
+fn a_restarted_actor_process_goes_on_from_the_servers_episode_number() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let mut actor = SimActor::sim(
+        CubePick::new(cfg.task.clone()).unwrap(),
+        cfg.human.clone(),
+        4,
+    )
+    .unwrap();
+    let mut link = connect(s.addr, &cfg, "solo");
+    actor.run_episode(&mut link).unwrap();
+    drop(link);
+    // A new process, with no --first-episode: it must not redo episode 0.
+    let started = Instant::now();
+    let mut link = loop {
+        let opts = ActorOptions::new(
+            &format!("ws://{}", s.addr),
+            "solo",
+            &fingerprint(&cfg),
+            cfg.agent.replan,
+        );
+        match RemoteLink::connect(opts, 0) {
+            Ok(l) => break l,
+            Err(e) => {
+                assert!(started.elapsed() < Duration::from_secs(15), "{e}");
+            }
+        }
+    };
+    actor.run_episode(&mut link).unwrap();
+    drop(link);
+    let numbers: Vec<u64> = stored_of(dir.path(), "solo").iter().map(|e| e.0).collect();
+    assert_eq!(numbers, vec![0, 1]);
+    s.stop();
+}
+
+#[test]
+fn an_episode_reopened_at_start_up_is_closed_when_its_actor_never_returns() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |_| {});
+    let (steps, _) = sim_steps(&cfg, 4);
+    let (mut ws, _) = welcomed(s.addr, &cfg, "gone", 1);
+    begin(&mut ws, 0);
+    send_steps(&mut ws, 0, 0, &steps);
+    s.stop(); // the server goes down with the episode open
+    drop(ws);
+    assert!(stored_of(dir.path(), "gone").is_empty());
+    let s = start(&cfg, dir.path(), |o| {
+        o.actor_grace = Duration::from_millis(500)
+    });
+    let started = Instant::now();
+    while stored_of(dir.path(), "gone").is_empty() {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the reopened episode was never closed"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(stored_of(dir.path(), "gone"), vec![(0, 4)]);
     s.stop();
 }

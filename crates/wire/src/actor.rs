@@ -30,6 +30,12 @@ pub enum ActorMessage {
         /// the server refuses a mismatch.
         fingerprint: String,
         actor: String,
+        /// Drawn once per actor process: the server refuses a second live
+        /// connection under `actor` from another session, and only the
+        /// session that began an episode may continue it (a new process
+        /// has the old one's open episode closed as cut short).
+        #[serde(default)]
+        session: Option<u64>,
     },
     /// Asks for a chunk for `observation`; answered by a `Chunk` with the same `id`.
     ChunkRequest { id: u64, observation: Observation },
@@ -117,6 +123,10 @@ pub enum ServerMessage {
         /// Steps already durable per unfinished episode of this actor, so a
         /// reconnecting actor resends only the rest: `(episode, steps)`.
         durable: Vec<(u64, u64)>,
+        /// The episode number this actor goes on from when it has none in
+        /// progress (one past the largest the server knows of it).
+        #[serde(default)]
+        next_episode: Option<u64>,
     },
     Chunk {
         id: u64,
@@ -190,6 +200,8 @@ pub enum ErrorCode {
     Storage,
     Internal,
     Unauthorized,
+    /// Another live session already uses this actor name.
+    NameInUse,
 }
 
 fn encode<T: Serialize>(m: &T) -> Vec<u8> {

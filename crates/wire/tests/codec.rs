@@ -269,6 +269,7 @@ fn actor_messages_round_trip() {
             protocol: 1,
             fingerprint: "abc".into(),
             actor: "robot-1".into(),
+            session: None,
         },
         ActorMessage::ChunkRequest {
             id: 7,

@@ -43,6 +43,20 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(seed) = args.seed {
         cfg.seed = seed;
     }
+    if args.resume && (args.config.is_some() || args.seed.is_some()) {
+        if let Some(dir) = checkpoint::locate(&args.out.join("checkpoint")) {
+            let theirs = checkpoint::load_config(&dir)?;
+            if theirs != cfg {
+                anyhow::bail!(
+                    "--resume continues {} with the config it was started with \
+                     ({}/config.toml), which differs from the --config/--seed given; drop \
+                     them to resume, or start a new run with another --out",
+                    args.out.display(),
+                    dir.display()
+                );
+            }
+        }
+    }
     if args.quarantine_damaged {
         for q in expo_learner::quarantine_damaged(&args.out)? {
             eprintln!(

@@ -200,4 +200,66 @@ base = { horizon = 4, hidden = [8], encoder = { proprio_dim_out = 4, image = { f
     assert!(text.contains("/2 successes"), "{text}");
     let (ok, text) = expo_ft(&["eval", "--checkpoint", tmp.path().to_str().unwrap()]);
     assert!(!ok && text.contains("holds no checkpoint"), "{text}");
+
+    // --resume with another config is refused, not silently ignored.
+    let mut other_seed = resume.clone();
+    other_seed.extend(["--seed", "5"]);
+    let (ok, text) = expo_ft(&other_seed);
+    assert!(
+        !ok && text.contains("differs from the --config/--seed"),
+        "{text}"
+    );
+
+    // A damaged episode: resume names it and the way forward, changes
+    // nothing; --quarantine-damaged moves it aside and the run goes on.
+    let store = out.join("replay/episodes");
+    let mut files: Vec<_> = std::fs::read_dir(&store)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    let victim = files[0].clone();
+    let mut bytes = std::fs::read(&victim).unwrap();
+    bytes[40] ^= 0x04;
+    std::fs::write(&victim, &bytes).unwrap();
+    let (ok, text) = expo_ft(&resume);
+    assert!(!ok && text.contains("--quarantine-damaged"), "{text}");
+    assert_eq!(std::fs::read(&victim).unwrap(), bytes);
+    let mut quarantine = resume.clone();
+    quarantine.push("--quarantine-damaged");
+    let (ok, text) = expo_ft(&quarantine);
+    assert!(ok, "{text}");
+    assert!(text.contains("quarantined episode 0"), "{text}");
+    assert_eq!(
+        std::fs::read(
+            out.join("replay/quarantine")
+                .join(victim.file_name().unwrap())
+        )
+        .unwrap(),
+        bytes
+    );
+
+    // A run that cannot start leaves no directory behind.
+    let bad = tmp.path().join("bad.toml");
+    // (valid as a config; fails once the run directory is made)
+    std::fs::write(
+        &bad,
+        "[agent.pi05]\nprompt = \"x\"\ntokenizer = \"/nonexistent.model\"\n",
+    )
+    .unwrap();
+    let never = tmp.path().join("never");
+    let (ok, text) = expo_ft(&[
+        "train",
+        "--config",
+        bad.to_str().unwrap(),
+        "--out",
+        never.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(!ok && text.contains("nonexistent.model"), "{text}");
+    assert!(
+        !never.exists(),
+        "a failed start left {} behind",
+        never.display()
+    );
 }

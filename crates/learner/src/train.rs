@@ -319,7 +319,22 @@ impl Trainer {
     /// Opens a run directory: fresh (refusing one that already holds a
     /// checkpoint) or, with `resume`, from its checkpoint when it has one
     /// (and fresh when it has none, so `--resume` is always safe to pass).
+    /// A directory this call created is removed again if opening fails.
     pub fn open(
+        cfg: TrainConfig,
+        out: &Path,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self, LearnerError> {
+        let created = !out.exists();
+        let opened = Self::open_in(cfg, out, resume, progress);
+        if opened.is_err() && created {
+            let _ = std::fs::remove_dir_all(out);
+        }
+        opened
+    }
+
+    fn open_in(
         cfg: TrainConfig,
         out: &Path,
         resume: bool,
@@ -338,6 +353,16 @@ impl Trainer {
             _ => cfg,
         };
         cfg.validate()?;
+        if existing.is_none() {
+            if cfg.sft.steps == 0 {
+                eprintln!(
+                    "note: sft.steps = 0: the base policy starts untrained on the demonstrations"
+                );
+            }
+            if cfg.online.steps == 0 {
+                eprintln!("note: online.steps = 0: the run ends after SFT and its evaluation");
+            }
+        }
         std::fs::create_dir_all(out).map_err(|e| LearnerError::Io {
             what: format!("create {}", out.display()),
             source: e,

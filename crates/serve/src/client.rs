@@ -24,7 +24,7 @@ use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
 use tungstenite::Message;
 
-use crate::conn::{ws_config, Conn, ConnError};
+use crate::conn::{ws_config, Conn, ConnError, Stream};
 use crate::ServeError;
 
 #[derive(Clone, Debug)]
@@ -161,6 +161,7 @@ impl RemoteLink {
                 .map_err(|e| Failure::Refused(format!("API key: {e}")))?;
             req.headers_mut().insert("Authorization", v);
         }
+        let stream = Stream::with_deadline(stream, o.dead_after);
         let (ws, _) =
             tungstenite::client::client_with_config(req, stream, Some(ws_config(o.max_frame)))
                 .map_err(|e| match e {
@@ -585,6 +586,7 @@ impl OpenpiClient {
             req.headers_mut().insert("Authorization", v);
         }
         let max_frame = expo_wire::actor::DEFAULT_MAX_FRAME;
+        let stream = Stream::with_deadline(stream, dead_after);
         let (ws, _) =
             tungstenite::client::client_with_config(req, stream, Some(ws_config(max_frame)))
                 .map_err(|e| ServeError::WebSocket(e.to_string()))?;

@@ -2,7 +2,7 @@
 //! poll interval, so the owner can interleave its own work (a reply that
 //! became ready, a keepalive ping) and notices a silent peer.
 
-use std::io::ErrorKind;
+use std::io::{ErrorKind, Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
@@ -40,8 +40,56 @@ pub(crate) fn ws_config(max_frame: usize) -> WebSocketConfig {
         .max_frame_size(Some(max_frame))
 }
 
+/// A TCP stream whose reads fail once a deadline has passed: the whole
+/// handshake must arrive by then, however slowly a peer trickles bytes
+/// (each read waits only for what is left). Without a deadline it is the
+/// plain stream.
+pub(crate) struct Stream {
+    tcp: TcpStream,
+    deadline: Option<Instant>,
+}
+
+impl Stream {
+    pub(crate) fn with_deadline(tcp: TcpStream, within: Duration) -> Self {
+        Self {
+            tcp,
+            deadline: Some(Instant::now() + within),
+        }
+    }
+
+    pub(crate) fn tcp(&self) -> &TcpStream {
+        &self.tcp
+    }
+}
+
+impl Read for Stream {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if let Some(deadline) = self.deadline {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(std::io::Error::new(
+                    ErrorKind::TimedOut,
+                    "the WebSocket handshake did not complete in time",
+                ));
+            }
+            self.tcp.set_read_timeout(Some(left))?;
+        }
+        self.tcp.read(buf)
+    }
+}
+
+impl Write for Stream {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.tcp.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.tcp.flush()
+    }
+}
+
 pub(crate) struct Conn {
-    ws: WebSocket<TcpStream>,
+    ws: WebSocket<Stream>,
     last_heard: Instant,
     last_ping: Instant,
     dead_after: Duration,
@@ -49,12 +97,15 @@ pub(crate) struct Conn {
 }
 
 impl Conn {
+    /// Takes over a WebSocket whose handshake is done: its stream's
+    /// deadline is lifted, reads wait one poll interval each.
     pub(crate) fn new(
-        ws: WebSocket<TcpStream>,
+        mut ws: WebSocket<Stream>,
         dead_after: Duration,
         ping_every: Duration,
     ) -> Result<Self, ConnError> {
-        let s = ws.get_ref();
+        ws.get_mut().deadline = None;
+        let s = ws.get_ref().tcp();
         s.set_read_timeout(Some(POLL))
             .and_then(|_| s.set_write_timeout(Some(dead_after)))
             .and_then(|_| s.set_nodelay(true))
@@ -73,6 +124,7 @@ impl Conn {
     pub(crate) fn set_poll(&mut self, d: Duration) -> Result<(), ConnError> {
         self.ws
             .get_ref()
+            .tcp()
             .set_read_timeout(Some(d))
             .map_err(|e| ConnError::Other(format!("socket options: {e}")))
     }
@@ -102,7 +154,10 @@ impl Conn {
             {
                 return Err(ConnError::Closed)
             }
-            Err(tungstenite::Error::Capacity(e)) => return Err(ConnError::TooLarge(e.to_string())),
+            Err(tungstenite::Error::Capacity(e)) => {
+                self.close_too_large(&e.to_string());
+                return Err(ConnError::TooLarge(e.to_string()));
+            }
             Err(e) => return Err(ConnError::Other(e.to_string())),
         };
         if let Some(m) = &got {
@@ -155,6 +210,31 @@ impl Conn {
 
     pub(crate) fn send_binary(&mut self, bytes: Vec<u8>) -> Result<(), ConnError> {
         self.send(Message::binary(bytes))
+    }
+
+    /// After an oversized frame: close code 1009 (message too big), then
+    /// the rest of the frame is read and dropped, so that the peer sees the
+    /// close rather than a reset (closing a socket with unread data resets
+    /// it). Best effort, bounded in time.
+    fn close_too_large(&mut self, why: &str) {
+        let frame = tungstenite::protocol::CloseFrame {
+            code: tungstenite::protocol::frame::coding::CloseCode::Size,
+            reason: why.chars().take(100).collect::<String>().into(),
+        };
+        let _ = self.ws.close(Some(frame));
+        let _ = self.ws.flush();
+        let tcp = self.ws.get_ref().tcp();
+        let _ = tcp.shutdown(std::net::Shutdown::Write);
+        let _ = tcp.set_read_timeout(Some(Duration::from_millis(200)));
+        let started = Instant::now();
+        let mut sink = [0u8; 64 << 10];
+        let mut reader = tcp;
+        while started.elapsed() < Duration::from_secs(2) {
+            match reader.read(&mut sink) {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {}
+            }
+        }
     }
 
     /// Closes politely (best effort).

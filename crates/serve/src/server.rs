@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -22,7 +22,7 @@ use tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tungstenite::http::StatusCode;
 use tungstenite::Message;
 
-use crate::conn::{ws_config, Conn, ConnError};
+use crate::conn::{ws_config, Conn, ConnError, Stream};
 use crate::ServeError;
 
 /// How the server listens and how long it waits.
@@ -43,6 +43,9 @@ pub struct ServeOptions {
     /// Stop once the run is done and every actor has left (otherwise keep
     /// serving inference with the final policy).
     pub exit_when_done: bool,
+    /// Connections served at once; more are answered HTTP 503 and closed.
+    /// (The WebSocket handshake of each must complete within `dead_after`.)
+    pub max_connections: usize,
 }
 
 impl ServeOptions {
@@ -56,6 +59,7 @@ impl ServeOptions {
             actor_grace: Duration::from_secs(30),
             observation_keys: ObservationKeys::cube_pick(),
             exit_when_done: true,
+            max_connections: 64,
         }
     }
 }
@@ -134,7 +138,7 @@ impl Server {
     /// starts the learner thread. Refuses a non-loopback address without an
     /// API key.
     pub fn bind(mut trainer: Trainer, opts: ServeOptions) -> Result<Self, ServeError> {
-        if !opts.bind.ip().is_loopback() && opts.api_key.is_none() {
+        if !opts.bind.ip().is_loopback() && opts.api_key.as_deref().is_none_or(str::is_empty) {
             return Err(ServeError::Config(format!(
                 "listening on {} (not loopback) requires an API key (--api-key or \
                  EXPO_FT_API_KEY); clients send it as `Authorization: Api-Key <key>`",
@@ -205,15 +209,26 @@ impl Server {
             fingerprint: self.fingerprint.clone(),
             generations: self.generations.clone(),
         });
+        let live = Arc::new(AtomicUsize::new(0));
+        let mut backoff = AcceptBackoff::default();
         while !self.stop.load(Ordering::SeqCst) && !self.learner.is_finished() {
             match self.listener.accept() {
                 Ok((stream, peer)) => {
+                    backoff.ok();
+                    if live.load(Ordering::SeqCst) >= self.opts.max_connections {
+                        refuse_busy(stream, self.opts.max_connections);
+                        continue;
+                    }
                     let ctx = ctx.clone();
                     let jobs = self.jobs.clone();
                     let stop = self.stop.clone();
+                    let slot = Slot::take(&live);
                     let spawned = std::thread::Builder::new()
                         .name(format!("conn-{peer}"))
-                        .spawn(move || connection(stream, peer, &ctx, jobs, &stop));
+                        .spawn(move || {
+                            let _slot = slot;
+                            connection(stream, peer, &ctx, jobs, &stop)
+                        });
                     if let Err(e) = spawned {
                         eprintln!("cannot serve {peer}: {e}");
                     }
@@ -221,7 +236,7 @@ impl Server {
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                     std::thread::sleep(Duration::from_millis(20));
                 }
-                Err(e) => eprintln!("accept: {e}"),
+                Err(e) => backoff.failed(&e),
             }
         }
         self.stop.store(true, Ordering::SeqCst);
@@ -237,6 +252,66 @@ impl Server {
 struct Welcomed {
     durable: Vec<(u64, u64)>,
     next_episode: u64,
+}
+
+/// One of `max_connections`, held by a connection thread while it lives.
+struct Slot(Arc<AtomicUsize>);
+
+impl Slot {
+    fn take(live: &Arc<AtomicUsize>) -> Self {
+        live.fetch_add(1, Ordering::SeqCst);
+        Self(live.clone())
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Answers a connection over the cap with HTTP 503 (best effort, without
+/// waiting on the peer) and closes it.
+fn refuse_busy(mut stream: TcpStream, cap: usize) {
+    use std::io::Write;
+    let body = format!("the server is at its limit of {cap} connections; retry shortly\n");
+    let _ = stream.set_nonblocking(true);
+    let _ = write!(
+        stream,
+        "HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nContent-Length: {}\r\n\
+         Connection: close\r\n\r\n{body}",
+        body.len()
+    );
+}
+
+/// Failing accepts (out of file descriptors, most often) back off, from
+/// 10 ms to 1 s, and are reported once per backoff, not once per try.
+#[derive(Default)]
+struct AcceptBackoff {
+    wait: Duration,
+    failures: u64,
+}
+
+impl AcceptBackoff {
+    fn ok(&mut self) {
+        if self.failures > 0 {
+            eprintln!("accept: recovered after {} failed tries", self.failures);
+        }
+        *self = Self::default();
+    }
+
+    fn failed(&mut self, e: &std::io::Error) {
+        self.failures += 1;
+        self.wait = (self.wait * 2).clamp(Duration::from_millis(10), Duration::from_secs(1));
+        if self.failures.is_power_of_two() {
+            eprintln!(
+                "accept: {e} ({} tries so far; waiting {} ms between tries)",
+                self.failures,
+                self.wait.as_millis()
+            );
+        }
+        std::thread::sleep(self.wait);
+    }
 }
 
 /// What every connection thread needs.
@@ -262,9 +337,11 @@ fn connection(
     jobs: Sender<Job>,
     stop: &AtomicBool,
 ) {
-    // The handshake itself must not hang on a silent peer.
+    // The handshake must complete within dead_after, however slowly the
+    // peer sends it.
     let _ = stream.set_nonblocking(false);
-    let _ = stream.set_read_timeout(Some(ctx.opts.dead_after));
+    let _ = stream.set_write_timeout(Some(ctx.opts.dead_after));
+    let stream = Stream::with_deadline(stream, ctx.opts.dead_after);
     let mut route = Route::Inference;
     let key = ctx.opts.api_key.clone();
     let callback = |req: &Request, resp: Response| -> Result<Response, ErrorResponse> {
@@ -830,7 +907,8 @@ fn learner_thread(
                         };
                         let fatal = code == ErrorCode::Storage || code == ErrorCode::Internal;
                         eprintln!("actor {actor}: {e}");
-                        let _ = reply.send(ServerMessage::error(code, &e, false));
+                        // Fatal ones stop the server: the actor hears so.
+                        let _ = reply.send(ServerMessage::error(code, &e, fatal));
                         if fatal {
                             // Storage failed: stop taking data rather than lose it.
                             break Err(ServeError::Learner(e));

@@ -465,11 +465,21 @@ fn bad_input_is_named_and_other_clients_keep_being_served() {
         ServerMessage::Welcome { .. }
     ));
     let _ = ws.send(Message::binary(vec![0u8; 100 << 10]));
-    let closed = (0..50).any(|_| match ws.read() {
-        Err(_) | Ok(Message::Close(_)) => true,
-        Ok(_) => false,
+    // Closed with 1009 (message too big), not reset.
+    let close = (0..50).find_map(|_| match ws.read() {
+        Ok(Message::Close(frame)) => Some(Ok(frame)),
+        Err(e) => Some(Err(e.to_string())),
+        Ok(_) => None,
     });
-    assert!(closed, "the oversized sender is disconnected");
+    match close {
+        Some(Ok(Some(frame))) => {
+            assert_eq!(
+                frame.code,
+                tungstenite::protocol::frame::coding::CloseCode::Size
+            );
+        }
+        other => panic!("the oversized sender was not closed with 1009: {other:?}"),
+    }
     let r = ask(&mut other, &ActorMessage::Ping { nonce: 7 });
     assert_eq!(r, ServerMessage::Pong { nonce: 7 });
     // Version and fingerprint mismatches are fatal, with the reason.
@@ -557,6 +567,11 @@ fn api_keys_are_required_off_loopback_and_checked_when_set() {
     let trainer = Trainer::open(cfg.clone(), dir.path(), true, false).unwrap();
     let mut opts = ServeOptions::loopback(0);
     opts.bind = "0.0.0.0:0".parse().unwrap();
+    let err = Server::bind(trainer, opts.clone()).err().unwrap();
+    assert!(err.to_string().contains("requires an API key"), "{err}");
+    // An empty key is no key (every client would be refused).
+    opts.api_key = Some(String::new());
+    let trainer = Trainer::open(cfg.clone(), dir.path(), true, false).unwrap();
     let err = Server::bind(trainer, opts).err().unwrap();
     assert!(err.to_string().contains("requires an API key"), "{err}");
     let s = start(&cfg, dir.path(), |o| o.api_key = Some("s3cret".into()));
@@ -1066,5 +1081,79 @@ fn an_episode_reopened_at_start_up_is_closed_when_its_actor_never_returns() {
         std::thread::sleep(Duration::from_millis(100));
     }
     assert_eq!(stored_of(dir.path(), "gone"), vec![(0, 4)]);
+    s.stop();
+}
+
+#[test]
+fn a_handshake_trickled_byte_by_byte_is_cut_off_at_the_deadline() {
+    use std::io::{Read, Write};
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |o| o.dead_after = Duration::from_secs(1));
+    let mut tcp = TcpStream::connect(s.addr).unwrap();
+    tcp.set_read_timeout(Some(Duration::from_millis(250)))
+        .unwrap();
+    let request = b"GET /actor HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n";
+    let started = Instant::now();
+    let mut closed_at = None;
+    // One byte every 250 ms: each read of the server's gets something
+    // well within any per-read timeout.
+    for &b in request.iter().cycle().take(40) {
+        if tcp.write_all(&[b]).is_err() {
+            closed_at = Some(started.elapsed());
+            break;
+        }
+        let mut buf = [0u8; 256];
+        match tcp.read(&mut buf) {
+            Ok(0) => {
+                closed_at = Some(started.elapsed());
+                break;
+            }
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(_) => {
+                closed_at = Some(started.elapsed());
+                break;
+            }
+        }
+    }
+    let at = closed_at.expect("a trickling handshake held its connection for 10 s");
+    assert!(at < Duration::from_secs(3), "cut off after {at:?}");
+    s.stop();
+}
+
+#[test]
+fn connections_over_the_cap_get_503_and_a_freed_slot_serves_again() {
+    use std::io::Read;
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    let s = start(&cfg, dir.path(), |o| {
+        o.max_connections = 3;
+        o.dead_after = Duration::from_secs(1);
+    });
+    // Three silent peers hold every slot (until the handshake deadline).
+    let silent: Vec<TcpStream> = (0..3)
+        .map(|_| TcpStream::connect(s.addr).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    let mut fourth = TcpStream::connect(s.addr).unwrap();
+    fourth
+        .set_read_timeout(Some(Duration::from_secs(2)))
+        .unwrap();
+    let mut reply = String::new();
+    let _ = fourth.read_to_string(&mut reply);
+    assert!(reply.starts_with("HTTP/1.1 503"), "{reply:?}");
+    assert!(reply.contains("limit of 3 connections"), "{reply:?}");
+    // The silent ones are cut off at the deadline; the slots serve again.
+    std::thread::sleep(Duration::from_millis(1500));
+    let (mut ws, _) = welcomed(s.addr, &cfg, "after", 1);
+    assert!(matches!(
+        ask(&mut ws, &ActorMessage::Ping { nonce: 3 }),
+        ServerMessage::Pong { nonce: 3 }
+    ));
+    drop((silent, ws));
     s.stop();
 }

@@ -216,6 +216,7 @@ fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], limit: usize) -> Result<T, Wi
             limit,
         });
     }
+    crate::bound::check(bytes, crate::bound::MAX_ELEMENTS)?;
     rmp_serde::from_slice(bytes).map_err(|e| WireError::Msgpack(e.to_string()))
 }
 

@@ -8,6 +8,8 @@ pub enum WireError {
     Msgpack(String),
     #[error("message of {got} bytes exceeds the limit of {limit} bytes")]
     TooLarge { got: usize, limit: usize },
+    #[error("message holds more than {limit} msgpack values (send images and arrays as bin)")]
+    TooComplex { limit: usize },
     #[error("unsupported dtype {got:?}: expected {expected}")]
     DType { got: String, expected: &'static str },
     #[error("bad array: {0}")]

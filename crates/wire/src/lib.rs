@@ -6,6 +6,7 @@
 //! - [`ndarray`]: numpy arrays as openpi-client packs them.
 
 pub mod actor;
+pub mod bound;
 mod error;
 pub mod ndarray;
 pub mod openpi;

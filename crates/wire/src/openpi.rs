@@ -79,17 +79,9 @@ pub fn decode_frame(bytes: &[u8], limit: usize) -> Result<Value, WireError> {
             limit,
         });
     }
+    crate::bound::check(bytes, crate::bound::MAX_ELEMENTS)?;
     let mut rd = bytes;
-    let v = rmpv::decode::read_value_ref(&mut rd)
-        .map_err(|e| WireError::Msgpack(e.to_string()))?
-        .to_owned();
-    if !rd.is_empty() {
-        return Err(WireError::Msgpack(format!(
-            "{} trailing bytes after the message",
-            rd.len()
-        )));
-    }
-    Ok(v)
+    rmpv::decode::read_value(&mut rd).map_err(|e| WireError::Msgpack(e.to_string()))
 }
 
 /// Encodes a msgpack value.

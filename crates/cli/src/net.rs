@@ -181,8 +181,9 @@ pub fn act(args: &ActArgs) -> Result<()> {
         }
     }
     eprintln!(
-        "actor {}: {done} episodes, {} reconnects, {} steps the server already held after a reconnect",
-        args.actor, link.reconnects, link.already_held
+        "actor {}: {done} episodes, {} steps acknowledged, {} reconnects, {} steps the server \
+         already held after a reconnect",
+        args.actor, link.acknowledged, link.reconnects, link.already_held
     );
     Ok(())
 }

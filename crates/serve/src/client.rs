@@ -96,6 +96,8 @@ pub struct RemoteLink {
     /// Steps the server already held after a reconnect (their ack was
     /// lost): not sent again.
     pub already_held: u64,
+    /// Steps the server acknowledged as durable, over the link's life.
+    pub acknowledged: u64,
     finished: bool,
 }
 
@@ -124,6 +126,7 @@ impl RemoteLink {
             next_request: 0,
             reconnects: 0,
             already_held: 0,
+            acknowledged: 0,
             finished: false,
         };
         link.reconnect()?;
@@ -266,6 +269,7 @@ impl RemoteLink {
                 n += 1;
             }
         }
+        self.acknowledged += n;
         n
     }
 

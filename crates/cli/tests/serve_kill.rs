@@ -152,7 +152,10 @@ fn kill_9_of_the_server_loses_no_acknowledged_step() {
 /// then `{"Begin": meta}`, `{"Step": ...}`..., `{"End": ...}`. Returns
 /// ((actor, actor episode), steps) per complete episode, and the number
 /// of files without an End.
-fn independent_read(episodes: &Path) -> (Vec<((String, u64), usize)>, usize) {
+/// (actor, its episode number) of a stored episode.
+type Who = (String, u64);
+
+fn independent_read(episodes: &Path) -> (Vec<(Who, usize)>, usize) {
     use rmpv::Value;
     let key = |v: &Value, k: &str| -> Option<Value> {
         v.as_map()?
@@ -217,8 +220,7 @@ fn reported(log: &str, what: &str) -> u64 {
     let before = &line[..line.find(what).unwrap()];
     before
         .split(|c: char| !c.is_ascii_digit())
-        .filter(|s| !s.is_empty())
-        .last()
+        .rfind(|s| !s.is_empty())
         .unwrap()
         .parse()
         .unwrap()

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use expo_learner::actor::{build_device, Actor, DeviceKind, EpisodeOutcome};
-use expo_learner::{TrainConfig, Trainer};
+use expo_learner::TrainConfig;
 use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeOptions, Server};
 
 #[derive(Args)]
@@ -38,6 +38,13 @@ pub struct ServeArgs {
     /// Keep serving inference (the openpi route) after the run is done.
     #[arg(long)]
     pub keep_serving: bool,
+    /// Connections served at once; more are answered HTTP 503.
+    #[arg(long, default_value_t = 64)]
+    pub max_connections: usize,
+    /// With --resume: move episode files damaged past a torn write to
+    /// replay/quarantine/ (every byte kept) and go on without them.
+    #[arg(long, requires = "resume")]
+    pub quarantine_damaged: bool,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -58,13 +65,26 @@ fn seconds(s: f64, what: &str) -> Result<std::time::Duration> {
 
 pub fn serve(args: &ServeArgs) -> Result<()> {
     let cfg = load_config(&args.config)?;
-    let trainer = Trainer::open(cfg, &args.out, args.resume, !args.quiet)?;
+    let trainer = crate::train::open_run(
+        cfg,
+        &args.out,
+        crate::train::Opening {
+            resume: args.resume,
+            config_given: args.config.is_some(),
+            quarantine_damaged: args.quarantine_damaged,
+            progress: !args.quiet,
+        },
+    )?;
     let mut opts = ServeOptions::loopback(args.port);
     opts.bind = SocketAddr::new(args.host, args.port);
     opts.api_key = args.api_key.clone();
     opts.dead_after = seconds(args.dead_after, "--dead-after")?;
     opts.actor_grace = seconds(args.actor_grace, "--actor-grace")?;
     opts.exit_when_done = !args.keep_serving;
+    if args.max_connections == 0 {
+        bail!("--max-connections must be at least 1");
+    }
+    opts.max_connections = args.max_connections;
     let server = Server::bind(trainer, opts)?;
     let addr = server.local_addr()?;
     eprintln!(
@@ -94,7 +114,8 @@ pub struct ActArgs {
     /// Seeds this actor's episodes (different actors, different episodes).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// The actor's first episode number (to continue after a restart).
+    /// The actor's first episode number at least (the server's next number
+    /// for this actor wins when larger, so a restart needs no flag).
     #[arg(long, default_value_t = 0)]
     pub first_episode: u64,
     /// Stop after this many episodes (default: until the server's run ends).

@@ -1,6 +1,6 @@
 //! `expo-ft train` and `expo-ft eval`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
@@ -43,44 +43,16 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(seed) = args.seed {
         cfg.seed = seed;
     }
-    if args.resume && (args.config.is_some() || args.seed.is_some()) {
-        if let Some(dir) = checkpoint::locate(&args.out.join("checkpoint")) {
-            let theirs = checkpoint::load_config(&dir)?;
-            if theirs != cfg {
-                anyhow::bail!(
-                    "--resume continues {} with the config it was started with \
-                     ({}/config.toml), which differs from the --config/--seed given; drop \
-                     them to resume, or start a new run with another --out",
-                    args.out.display(),
-                    dir.display()
-                );
-            }
-        }
-    }
-    if args.quarantine_damaged {
-        for q in expo_learner::quarantine_damaged(&args.out)? {
-            eprintln!(
-                "quarantined episode {} ({} bytes) to {}: the run goes on without its {} \
-                 intact steps",
-                q.id,
-                q.bytes,
-                q.to.display(),
-                q.intact_steps
-            );
-        }
-    }
-    let mut trainer = match Trainer::open(cfg, &args.out, args.resume, !args.quiet) {
-        Err(e) if e.is_damaged_episode() => {
-            return Err(anyhow::Error::new(e).context(format!(
-                "the replay of {} holds a damaged episode file; nothing was changed. \
-                 `expo-ft train --out {} --resume --quarantine-damaged` moves it to \
-                 replay/quarantine/ and says how many steps that leaves out",
-                args.out.display(),
-                args.out.display()
-            )))
-        }
-        other => other?,
-    };
+    let mut trainer = open_run(
+        cfg,
+        &args.out,
+        Opening {
+            resume: args.resume,
+            config_given: args.config.is_some() || args.seed.is_some(),
+            quarantine_damaged: args.quarantine_damaged,
+            progress: !args.quiet,
+        },
+    )?;
     let s = trainer.run(Limits {
         episodes: args.stop_after_episodes,
     })?;
@@ -190,6 +162,56 @@ pub fn wilson_interval(k: usize, n: usize) -> (f64, f64) {
     let centre = (p + z * z / (2.0 * n)) / denom;
     let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
     ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// How `train` and `serve` open their run directory.
+pub struct Opening {
+    pub resume: bool,
+    /// A --config or --seed was given (checked against a resumed run's).
+    pub config_given: bool,
+    pub quarantine_damaged: bool,
+    pub progress: bool,
+}
+
+/// Opens (or resumes) the run in `out`: refuses a resume whose given
+/// config differs from the run's own, moves damaged episode files aside
+/// when asked, and names the way forward when one blocks the resume.
+pub fn open_run(cfg: TrainConfig, out: &Path, how: Opening) -> Result<Trainer> {
+    if how.resume && how.config_given {
+        if let Some(dir) = checkpoint::locate(&out.join("checkpoint")) {
+            let theirs = checkpoint::load_config(&dir)?;
+            if theirs != cfg {
+                anyhow::bail!(
+                    "--resume continues {} with the config it was started with \
+                     ({}/config.toml), which differs from the --config/--seed given; drop \
+                     them to resume, or start a new run with another --out",
+                    out.display(),
+                    dir.display()
+                );
+            }
+        }
+    }
+    if how.quarantine_damaged {
+        for q in expo_learner::quarantine_damaged(out)? {
+            eprintln!(
+                "quarantined episode {} ({} bytes) to {}: the run goes on without its {} \
+                 intact steps",
+                q.id,
+                q.bytes,
+                q.to.display(),
+                q.intact_steps
+            );
+        }
+    }
+    match Trainer::open(cfg, out, how.resume, how.progress) {
+        Err(e) if e.is_damaged_episode() => Err(anyhow::Error::new(e).context(format!(
+            "the replay of {} holds a damaged episode file; nothing was changed. \
+             Resuming with --quarantine-damaged moves it to replay/quarantine/ and says how \
+             many steps that leaves out",
+            out.display()
+        ))),
+        other => Ok(other?),
+    }
 }
 
 #[cfg(test)]

@@ -22,11 +22,11 @@ fn cpu_seconds() -> f64 {
     t(u.ru_utime) + t(u.ru_stime)
 }
 
-fn open_fds() -> u64 {
-    std::fs::read_dir("/proc/self/fd").unwrap().count() as u64
+fn open_fds() -> libc::rlim_t {
+    std::fs::read_dir("/proc/self/fd").unwrap().count() as libc::rlim_t
 }
 
-fn set_soft_limit(n: u64) {
+fn set_soft_limit(n: libc::rlim_t) {
     let mut r = libc::rlimit {
         rlim_cur: 0,
         rlim_max: 0,
@@ -34,7 +34,7 @@ fn set_soft_limit(n: u64) {
     // SAFETY: plain rlimit calls on a struct we own.
     unsafe {
         assert_eq!(libc::getrlimit(libc::RLIMIT_NOFILE, &mut r), 0);
-        r.rlim_cur = n as libc::rlim_t;
+        r.rlim_cur = n;
         assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &r), 0);
     }
 }
@@ -75,7 +75,7 @@ fn out_of_descriptors_the_server_backs_off_and_then_serves_again() {
         };
         // SAFETY: reads the current limit into a struct we own.
         unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) };
-        r.rlim_cur as u64
+        r.rlim_cur
     };
     set_soft_limit(open_fds() + 1);
     let cpu0 = cpu_seconds();

@@ -120,6 +120,11 @@ impl Conn {
         })
     }
 
+    /// When the peer was last heard from (any frame, keepalives included).
+    pub(crate) fn last_heard(&self) -> Instant {
+        self.last_heard
+    }
+
     /// How long one [`Self::poll`] waits for data (default [`POLL`]).
     pub(crate) fn set_poll(&mut self, d: Duration) -> Result<(), ConnError> {
         self.ws

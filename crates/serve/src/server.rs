@@ -101,9 +101,12 @@ enum Job {
         msg: ActorMessage,
         reply: Sender<ServerMessage>,
     },
+    /// An actor's connection ended; it was last heard at `last_heard`
+    /// (the grace to come back counts from then).
     Gone {
         actor: String,
         generation: u64,
+        last_heard: Instant,
     },
 }
 
@@ -561,6 +564,7 @@ fn actor_route(
     let _ = jobs.send(Job::Gone {
         actor: actor.clone(),
         generation,
+        last_heard: conn.last_heard(),
     });
     match result {
         Ok(()) | Err(ConnError::Closed) => {
@@ -885,10 +889,14 @@ fn learner_thread(
                     next_episode: started.next_episode,
                 }));
             }
-            Job::Gone { actor, generation } => {
+            Job::Gone {
+                actor,
+                generation,
+                last_heard,
+            } => {
                 if connected.get(&actor).map(|c| c.0) == Some(generation) {
                     connected.remove(&actor);
-                    gone.insert(actor, Instant::now());
+                    gone.insert(actor, last_heard);
                 }
             }
             Job::Actor { actor, msg, reply } => {

@@ -1157,3 +1157,36 @@ fn connections_over_the_cap_get_503_and_a_freed_slot_serves_again() {
     drop((silent, ws));
     s.stop();
 }
+
+#[test]
+fn the_grace_of_a_silent_actor_counts_from_when_it_was_last_heard() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(10_000);
+    // Dropped as dead 2 s after its last frame; 3 s to come back from then.
+    let s = start(&cfg, dir.path(), |o| {
+        o.dead_after = Duration::from_secs(2);
+        o.actor_grace = Duration::from_secs(3);
+    });
+    let (steps, _) = sim_steps(&cfg, 3);
+    let (mut ws, _) = welcomed(s.addr, &cfg, "mute", 1);
+    begin(&mut ws, 0);
+    send_steps(&mut ws, 0, 0, &steps);
+    let last_heard = Instant::now();
+    // The actor hangs: its socket stays open, nothing more is read or sent.
+    while stored_of(dir.path(), "mute").is_empty() {
+        assert!(
+            last_heard.elapsed() < Duration::from_secs(10),
+            "never closed"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let at = last_heard.elapsed();
+    // From when it was last heard: ~3 s; from when it was found dead: ~5 s.
+    assert!(
+        at > Duration::from_millis(2900) && at < Duration::from_millis(4300),
+        "closed {at:?} after the actor was last heard"
+    );
+    drop(ws);
+    s.stop();
+}

@@ -246,6 +246,26 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",
         agent_cfg.num_samples, agent_cfg.num_samples, agent_cfg.flow_steps
     );
+    let flops = Flops::of(&agent, &agent_cfg, args.image_size);
+    let peak = cpu_peak_flops(i64::from(tch::get_num_threads()));
+    let rate = |f: f64, ms: f64| f / (ms * 1e-3);
+    println!("  FLOPs counted from the shapes (convolutions and Linears; 2 per multiply-add):");
+    println!(
+        "    update round {:.1} GFLOP: {:.1} GFLOP/s; decision {:.1} MFLOP: {:.2} GFLOP/s",
+        flops.round * 1e-9,
+        rate(flops.round, round) * 1e-9,
+        flops.decision * 1e-6,
+        rate(flops.decision, act) * 1e-9,
+    );
+    match peak {
+        Some((p, how)) => println!(
+            "    float32 peak {:.0} GFLOP/s ({how}): round at {:.1}%, decision at {:.2}%",
+            p * 1e-9,
+            100.0 * rate(flops.round, round) / p,
+            100.0 * rate(flops.decision, act) / p,
+        ),
+        None => println!("    float32 peak: unknown on this machine (no /proc/cpuinfo)"),
+    }
     println!("  where a round goes (median round, ms and share):");
     for (name, ms) in [
         ("batch assembly", p.assembly),
@@ -269,4 +289,90 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// FLOPs of one update round and one decision, counted from the networks'
+/// shapes: every convolution at its output size (see
+/// `EncoderConfig::conv_flops`) and every Linear (2 x its weight's elements
+/// per row, read off the var stores); backward passes count twice their
+/// forward. Elementwise work (norms, activations, Adam, augmentation) is
+/// not counted, so the achieved rate is a lower bound.
+struct Flops {
+    round: f64,
+    decision: f64,
+}
+
+impl Flops {
+    fn of(
+        agent: &expo_algos::expo_ft::ExpoFt,
+        cfg: &expo_algos::expo_ft::ExpoFtConfig,
+        size: u32,
+    ) -> Self {
+        let stores: std::collections::BTreeMap<&str, &tch::nn::VarStore> =
+            agent.var_stores().into_iter().collect();
+        let linears = |store: &str, keep: &dyn Fn(&str) -> bool| -> f64 {
+            stores[store]
+                .variables()
+                .iter()
+                .filter(|(k, t)| k.ends_with("weight") && (2..=3).contains(&t.dim()) && keep(k))
+                .map(|(_, t)| 2.0 * t.numel() as f64)
+                .sum()
+        };
+        let cams = agent.layout().cameras.len() as f64;
+        let img = i64::from(size);
+        // Per observation (row) of each network's forward pass.
+        let critic_encoder =
+            cams * cfg.critic_encoder.image.conv_flops(img, img) + linears("encoder", &|_| true);
+        let base_encoder = cams * cfg.base.encoder.image.conv_flops(img, img)
+            + linears("base", &|k| k.contains("encoder"));
+        let velocity = linears("base", &|k| !k.contains("encoder"));
+        let heads = linears("critic", &|_| true); // every member
+        let member = heads / cfg.critic.members as f64;
+        let edit = linears("edit", &|_| true);
+        let (b, n) = (cfg.batch_size as f64, cfg.num_samples as f64);
+        let (steps, k) = (cfg.flow_steps as f64, cfg.target_subsample as f64);
+        // At one state: encoders, N flow samples, N edits, 2N candidates
+        // scored by the choosing members, the winner by the valuing ones.
+        let proposals = critic_encoder + base_encoder + n * steps * velocity + n * edit;
+        let decision = proposals + 2.0 * n * k * member;
+        let td_target = b * (proposals + 2.0 * n * k * member + k * member);
+        let critic = 3.0 * b * (critic_encoder + heads);
+        let edit_step = 3.0 * b * (edit + heads);
+        let base = 3.0 * b * cfg.base_steps as f64 * (base_encoder + velocity);
+        Self {
+            round: cfg.utd as f64 * (td_target + critic) + edit_step + base,
+            decision,
+        }
+    }
+}
+
+/// The nominal float32 peak of `threads` cores: clock x SIMD lanes x 2
+/// (fused multiply-add) x 2 FMA units, from /proc/cpuinfo.
+fn cpu_peak_flops(threads: i64) -> Option<(f64, String)> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz = info
+        .lines()
+        .filter(|l| l.starts_with("cpu MHz"))
+        .filter_map(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+        .fold(0.0, f64::max);
+    let flags = info.lines().find(|l| l.starts_with("flags"))?;
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let (lanes, isa) = if has("avx512f") {
+        (16.0, "AVX-512")
+    } else if has("avx2") && has("fma") {
+        (8.0, "AVX2 + FMA")
+    } else {
+        (4.0, "SSE")
+    };
+    if mhz <= 0.0 {
+        return None;
+    }
+    let per_core = mhz * 1e6 * lanes * 2.0 * 2.0;
+    Some((
+        per_core * threads as f64,
+        format!(
+            "{threads} cores x {:.2} GHz x {isa} x 2 FMA units",
+            mhz / 1e3
+        ),
+    ))
 }

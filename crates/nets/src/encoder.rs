@@ -113,6 +113,35 @@ impl EncoderConfig {
         }
     }
 
+    /// Floating-point operations of the convolutions of one forward pass
+    /// over one `h x w` image (a multiply-add counts 2; GroupNorm, ReLU,
+    /// pooling and the head's Linear are not counted).
+    pub fn conv_flops(&self, h: i64, w: i64) -> f64 {
+        let out = |x: i64, stride: i64| (x - 1) / stride + 1;
+        let conv = |c_in: i64, c_out: i64, k: i64, ho: i64, wo: i64| {
+            2.0 * (k * k * c_in * c_out) as f64 * (ho * wo) as f64
+        };
+        let (mut h, mut w) = (out(h, self.stem_stride), out(w, self.stem_stride));
+        let mut total = conv(3, self.filters, self.stem_kernel, h, w);
+        if self.stem_pool {
+            (h, w) = (out(h, 2), out(w, 2));
+        }
+        let mut c_in = self.filters;
+        for (i, &depth) in self.stage_depths.iter().enumerate() {
+            let c_out = self.stage_filters(i);
+            for j in 0..depth {
+                let stride = if i > 0 && j == 0 { 2 } else { 1 };
+                let (ho, wo) = (out(h, stride), out(w, stride));
+                total += conv(c_in, c_out, 3, ho, wo) + conv(c_out, c_out, 3, ho, wo);
+                if stride != 1 || c_in != c_out {
+                    total += conv(c_in, c_out, 1, ho, wo);
+                }
+                (h, w, c_in) = (ho, wo, c_out);
+            }
+        }
+        total
+    }
+
     /// Channels of stage `i`.
     pub fn stage_filters(&self, i: usize) -> i64 {
         if self.double_filters {

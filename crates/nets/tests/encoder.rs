@@ -220,3 +220,23 @@ fn spatial_softmax_finds_where_a_channel_peaks() {
     assert!((got[1] + 1.0).abs() < 1e-4, "y {got:?}");
     assert!((got[2] - 2.0).abs() < 1e-5, "mean {got:?}");
 }
+
+#[test]
+fn conv_flops_count_each_convolution_once_at_its_output_size() {
+    // The default at 64x64, by hand: stem 3x3 (3 -> 16) at 32x32, stage 0
+    // two 3x3 (16 -> 16) at 32x32, stage 1 3x3 (16 -> 32) and 3x3 (32 -> 32)
+    // and the 1x1 projection (16 -> 32) at 16x16; 2 FLOPs per multiply-add.
+    let by_hand = 2.0
+        * (9.0 * 3.0 * 16.0 * 1024.0
+            + 2.0 * 9.0 * 16.0 * 16.0 * 1024.0
+            + (9.0 * 16.0 * 32.0 + 9.0 * 32.0 * 32.0 + 16.0 * 32.0) * 256.0);
+    assert_eq!(EncoderConfig::default().conv_flops(64, 64), by_hand);
+    // The paper's layout is ResNet-34's: 3.6 G multiply-adds at 224x224
+    // (He et al. 2016, Table 1), the fc layer not counted here.
+    let resnet34 = EncoderConfig::paper().conv_flops(224, 224);
+    assert!(
+        (resnet34 / 7.2e9 - 1.0).abs() < 0.03,
+        "{:.3e} FLOPs",
+        resnet34
+    );
+}

@@ -21,6 +21,18 @@ use crate::config::{ConfigError, CubePickConfig};
 use crate::cube_pick::CubePickState;
 use crate::expert::{Phase, ScriptedExpert};
 
+/// Where the simulated human lets go of the robot.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HandBack {
+    /// As soon as the gripper is on track above the cube (descending,
+    /// closing or lifting in the expert's plan): the policy does the grasp.
+    OnTrack,
+    /// Once the cube is held and lifted `hand_back_lift` of the way: the
+    /// human does the grasp.
+    Lifted,
+}
+
 /// How the simulated human decides when to watch and when to hand back.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -54,8 +66,11 @@ pub struct HumanConfig {
     pub window: u32,
     /// `adaptive`: human steps allowed over the whole run.
     pub budget_steps: u64,
-    /// `adaptive`: the human hands back once holding the cube this far up,
-    /// as a share of the lift height (0: as soon as it is held).
+    /// Where the human hands back; absent: the mode's own (`fading`:
+    /// on track above the cube, `adaptive`: lifted).
+    pub hand_back: Option<HandBack>,
+    /// With `hand_back = "lifted"`: the human hands back once holding the
+    /// cube this far up, as a share of the lift height (0: once held).
     pub hand_back_lift: f32,
     /// `fading`: online steps over which the watch probability fades
     /// linearly to zero.
@@ -75,6 +90,7 @@ impl Default for HumanConfig {
             initial_budget: 1.0,
             window: 10,
             budget_steps: 1200,
+            hand_back: None,
             hand_back_lift: 0.25,
             fade_steps: 6000,
             noise_std: 0.05,
@@ -243,16 +259,24 @@ impl SimulatedHuman {
         Some(self.expert.act(s, cfg))
     }
 
+    /// Where the human lets go (see [`HandBack`]).
+    pub fn hand_back(&self) -> HandBack {
+        self.cfg.hand_back.unwrap_or(match self.cfg.mode {
+            HumanMode::Fading => HandBack::OnTrack,
+            HumanMode::Adaptive => HandBack::Lifted,
+        })
+    }
+
     /// Whether the robot is where the human lets go: on track above the
-    /// cube (`fading`), or holding it lifted `hand_back_lift` of the way
-    /// (`adaptive`; progress is 3 + the lifted share once held).
+    /// cube, or holding it lifted `hand_back_lift` of the way (progress is
+    /// 3 + the lifted share once held).
     fn can_hand_back(&self, s: &CubePickState, cfg: &CubePickConfig, progress: f32) -> bool {
-        match self.cfg.mode {
-            HumanMode::Fading => {
+        match self.hand_back() {
+            HandBack::OnTrack => {
                 let (phase, _) = ScriptedExpert::plan(s, cfg);
                 matches!(phase, Phase::Descend | Phase::Close | Phase::Lift)
             }
-            HumanMode::Adaptive => s.grasped && progress >= 3.0 + self.cfg.hand_back_lift,
+            HandBack::Lifted => s.grasped && progress >= 3.0 + self.cfg.hand_back_lift,
         }
     }
 }
@@ -352,6 +376,35 @@ mod tests {
         // At the hand-back the cube is held and lifted a quarter of the way.
         assert!(back.2, "handed back without a grasp: {switches:?}");
         assert!(back.1 >= 3.0 + hc.hand_back_lift, "{switches:?}");
+    }
+
+    #[test]
+    fn the_hand_back_point_is_chosen_apart_from_the_watch_rule() {
+        let mut env = CubePick::new(cfg()).unwrap();
+        env.reset(2).unwrap();
+        let hc = HumanConfig {
+            hand_back: Some(HandBack::OnTrack),
+            ..HumanConfig::default()
+        };
+        let switches = switches_over_an_idle_policy(&hc, &mut env);
+        assert!(switches.len() >= 2, "{switches:?}");
+        // Handed back on track above the cube, before any grasp: the policy
+        // closes the gripper itself.
+        let back = switches[1];
+        assert!(!back.2, "handed back holding the cube: {switches:?}");
+        assert!((1.0..3.0).contains(&back.1), "{switches:?}");
+        let h = SimulatedHuman::new(hc, 0).unwrap();
+        assert_eq!(h.hand_back(), HandBack::OnTrack);
+        let lifted = SimulatedHuman::new(HumanConfig::default(), 0).unwrap();
+        assert_eq!(lifted.hand_back(), HandBack::Lifted);
+        let fading = HumanConfig {
+            mode: HumanMode::Fading,
+            ..HumanConfig::default()
+        };
+        assert_eq!(
+            SimulatedHuman::new(fading, 0).unwrap().hand_back(),
+            HandBack::OnTrack
+        );
     }
 
     #[test]

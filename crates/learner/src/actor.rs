@@ -34,7 +34,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::train::{mix, STREAM_HUMAN, STREAM_ONLINE, STREAM_WATCH};
+use crate::streams::{mix, STREAM_HUMAN, STREAM_ONLINE, STREAM_WATCH};
 use crate::LearnerError;
 
 /// What the learner hands an actor at the start of an episode.

@@ -24,7 +24,7 @@ use expo_algos::expo_ft::{optimizer_tensors, AgentCounters, ExpoFt};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::train::TrainerState;
+use crate::state::TrainerState;
 use crate::{LearnerError, TrainConfig};
 
 /// 2: the critic's encoder in a file of its own, no target encoder and no

@@ -18,22 +18,18 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
-use expo_algos::expo_ft::{Acting, ChunkBatch, Decision, ExpoFt, Layout, OtfPolicy, UpdateInfo};
-use expo_algos::AgentError;
+use expo_algos::expo_ft::{Acting, Decision, ExpoFt, Layout, OtfPolicy, UpdateInfo};
 use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord,
 };
 use expo_replay::{
-    ChunkSpec, EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, ReplayBuffer, SampleFrom,
-    StoreHeader,
+    EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, ReplayBuffer, SampleFrom, StoreHeader,
 };
 use expo_sim::{expert_episode, CubePick, ScriptedExpert};
 
 use crate::task::{make_env, task_name, BoxEnv, Normalized};
 use indicatif::{ProgressBar, ProgressStyle};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::Device;
 
 use crate::actor::{
     build_device, ActingStats, Actor, EpisodeEnd, EpisodeOutcome, EpisodeTicket, Link,
@@ -41,62 +37,15 @@ use crate::actor::{
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
+use crate::sampling::sample_batch;
+pub use crate::state::{EvalRecord, Phase, TrainerState};
+use crate::streams::{mix, STREAM_ACTING, STREAM_DEMO, STREAM_EVAL, STREAM_EXPERT};
 use crate::updater::{lock, read, write, Plan, Sampling, Updater};
 use crate::{checkpoint, LearnerError, TrainConfig};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of
 /// different runs and seeds are comparable.
 pub const EVAL_SEED_BASE: u64 = 10_000_000;
-
-/// Where the run is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Phase {
-    Sft,
-    Online,
-    Done,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EvalRecord {
-    pub online_steps: u64,
-    pub successes: usize,
-    pub trials: usize,
-    pub mean_length: f64,
-    /// Mean best task progress (see [`EvalOutcome::mean_progress`]).
-    pub mean_progress: f64,
-    /// `sft` (base policy alone) or `expo-ft` (OTF with edits).
-    pub policy: String,
-    pub wall_s: f64,
-    /// Indices of the failed trials (see [`EvalOutcome::failed`]); absent
-    /// in runs from before it was recorded.
-    #[serde(default)]
-    pub failed: Vec<usize>,
-}
-
-/// The trainer's counters; checkpointed with the agent.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainerState {
-    pub phase: Phase,
-    pub online_steps: u64,
-    pub online_episodes: u64,
-    pub next_eval_at: u64,
-    pub evals: Vec<EvalRecord>,
-    /// Wall time spent before this process started (resumes add up).
-    pub wall_s: f64,
-    /// Episodes in the replay buffer when the checkpoint was written.
-    pub buffer_episodes: usize,
-    /// Steps of each remote actor's open episode, already counted in
-    /// `online_steps` when the checkpoint was written.
-    #[serde(default)]
-    pub open_steps: BTreeMap<String, u64>,
-    /// Online episodes a person discarded (not in the replay).
-    #[serde(default)]
-    pub discarded_episodes: u64,
-    /// Online steps when update rounds began (after
-    /// `online.updates_after_episodes` episodes); none before.
-    #[serde(default)]
-    pub updates_from_step: Option<u64>,
-}
 
 /// The recent online episodes as the simulated human sees them
 /// ([`Trainer::recent_outcomes`]).
@@ -168,46 +117,6 @@ pub struct EpisodeMetrics {
 pub struct Limits {
     /// Stop (with a checkpoint) after this many online episodes in this process.
     pub episodes: Option<u64>,
-}
-
-pub(crate) fn mix(seed: u64, stream: u64, index: u64) -> u64 {
-    // splitmix64 of a combined key: decorrelated streams from one seed.
-    let mut z = seed
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(stream.wrapping_mul(0xD1B5_4A32_D192_ED03))
-        .wrapping_add(index);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-const STREAM_DEMO: u64 = 1;
-pub(crate) const STREAM_ONLINE: u64 = 2;
-pub(crate) const STREAM_HUMAN: u64 = 3;
-pub(crate) const STREAM_WATCH: u64 = 4;
-const STREAM_EXPERT: u64 = 5;
-const STREAM_ACTING: u64 = 6;
-const STREAM_EVAL: u64 = 7;
-
-/// Draws a minibatch of chunk transitions.
-pub(crate) fn sample_batch(
-    buffer: &ReplayBuffer,
-    spec: &ChunkSpec,
-    from: SampleFrom,
-    demo_fraction: Option<f32>,
-    cameras: &[String],
-    rng: &mut ChaCha8Rng,
-    n: usize,
-) -> Result<ChunkBatch, AgentError> {
-    let starts = match (from, demo_fraction) {
-        (SampleFrom::All, Some(f)) => buffer.sample_mixed(n, f, rng)?,
-        _ => buffer.sample_starts(n, from, rng)?,
-    };
-    let transitions = starts
-        .iter()
-        .map(|s| buffer.chunk(*s, spec))
-        .collect::<Result<Vec<_>, _>>()?;
-    ChunkBatch::from_transitions(&transitions, cameras, Device::Cpu)
 }
 
 /// What an evaluation measured.

@@ -23,7 +23,8 @@ use std::time::Duration;
 use expo_algos::expo_ft::{BatchPurpose, ExpoFt, OtfPolicy, UpdateInfo};
 use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
 
-use crate::train::{sample_batch, TrainerState};
+use crate::sampling::sample_batch;
+use crate::state::TrainerState;
 use crate::{checkpoint, LearnerError, TrainConfig};
 
 /// Locks, taking over a lock whose holder panicked (the panic itself is

@@ -7,8 +7,6 @@
 //! Chunks are flattened row-major: a chunk of `C` actions of dimension `A` is
 //! a `[C*A]` row whose first `A` values are the first action.
 
-use std::collections::BTreeMap;
-
 use expo_core::{ActionSpec, Observation, ObservationSpec};
 use expo_nets::{
     images_to_tensor, polyak_update, rows_to_tensor, EnsembleConfig, EnsembleMlp, FlowConfig,
@@ -25,6 +23,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
+use crate::agent::{Agent, Metrics, Policy, Published, Sampler};
 use crate::augment::{augment, AugmentConfig};
 use crate::AgentError;
 
@@ -547,6 +546,22 @@ pub struct UpdateInfo {
     pub edit_entropy: f64,
     /// Share of TD-target candidates that were edited chunks.
     pub edited_share: f64,
+}
+
+impl UpdateInfo {
+    /// The figures by name, as `metrics.jsonl` logs them.
+    pub fn metrics(&self) -> Metrics {
+        Metrics::from([
+            ("critic_loss".to_string(), self.critic_loss),
+            ("q_mean".to_string(), self.q_mean),
+            ("target_mean".to_string(), self.target_mean),
+            ("base_loss".to_string(), self.base_loss),
+            ("edit_loss".to_string(), self.edit_loss),
+            ("alpha".to_string(), self.alpha),
+            ("edit_entropy".to_string(), self.edit_entropy),
+            ("edited_share".to_string(), self.edited_share),
+        ])
+    }
 }
 
 /// Where one update round's wall time went, in milliseconds (see
@@ -1264,29 +1279,19 @@ impl OtfPolicy {
     }
 }
 
-/// What evaluation and acting need of a policy: the agent itself (the
-/// synchronous schedules) or a published copy ([`OtfPolicy`]).
-pub trait Acting {
-    /// One OTF decision (the chunk to execute, `C` actions).
-    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError>;
-    /// The base policy alone.
-    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError>;
-    fn config(&self) -> &ExpoFtConfig;
-}
-
-impl Acting for ExpoFt {
+impl Policy for ExpoFt {
     fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         ExpoFt::act(self, obs)
     }
     fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
         ExpoFt::act_base(self, obs)
     }
-    fn config(&self) -> &ExpoFtConfig {
-        ExpoFt::config(self)
+    fn replan(&self) -> usize {
+        self.cfg.replan
     }
 }
 
-impl Acting for OtfPolicy {
+impl Policy for OtfPolicy {
     fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         reseed_torch(&mut self.rng);
         let members = target_members(&mut self.rng, &self.cfg, self.device);
@@ -1296,8 +1301,68 @@ impl Acting for OtfPolicy {
         reseed_torch(&mut self.rng);
         self.nets().act_base(obs)
     }
-    fn config(&self) -> &ExpoFtConfig {
-        &self.cfg
+    fn replan(&self) -> usize {
+        self.cfg.replan
+    }
+}
+
+impl Published for OtfPolicy {
+    fn version(&self) -> u64 {
+        self.version
+    }
+    fn copy_from(&mut self, other: &Self) -> Result<(), AgentError> {
+        OtfPolicy::copy_from(self, other)
+    }
+}
+
+impl Agent for ExpoFt {
+    type Published = OtfPolicy;
+    fn layout(&self) -> &Layout {
+        &self.layout
+    }
+    fn chunk_spec(&self) -> ChunkSpec {
+        self.cfg.chunk_spec()
+    }
+    fn imitation_step(&mut self, batch: &ChunkBatch) -> Result<f64, AgentError> {
+        self.sft_step(batch)
+    }
+    fn update_round(&mut self, sample: &mut Sampler<'_>) -> Result<Metrics, AgentError> {
+        Ok(self
+            .update(|rng, n, purpose| sample(rng, n, purpose))?
+            .metrics())
+    }
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+    fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+    fn acting_copy(&self, seed: u64) -> Result<OtfPolicy, AgentError> {
+        ExpoFt::acting_copy(self, seed)
+    }
+    fn publish_into(&self, policy: &mut OtfPolicy) -> Result<(), AgentError> {
+        ExpoFt::publish_into(self, policy)
+    }
+    fn var_stores(&self) -> Vec<(&'static str, &VarStore)> {
+        ExpoFt::var_stores(self).into()
+    }
+    fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut VarStore)> {
+        ExpoFt::var_stores_mut(self).into()
+    }
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        ExpoFt::optimizers(self).into()
+    }
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        ExpoFt::optimizers_mut(self).into()
+    }
+    fn counters(&self) -> serde_json::Value {
+        serde_json::to_value(ExpoFt::counters(self)).unwrap_or_default()
+    }
+    fn restore_counters(&mut self, counters: serde_json::Value) -> Result<(), AgentError> {
+        let c: AgentCounters = serde_json::from_value(counters)
+            .map_err(|e| AgentError::Checkpoint(format!("agent counters: {e}")))?;
+        ExpoFt::restore_counters(self, c);
+        Ok(())
     }
 }
 
@@ -1322,18 +1387,4 @@ pub fn scaled_edit_log_prob(tanh_log_prob: &Tensor, dim: i64, edit_scale: f64) -
 /// factor `discount = gamma^k` per row (no entropy term in the backup).
 pub fn td_target(reward: &Tensor, discount: &Tensor, done: &Tensor, next_value: &Tensor) -> Tensor {
     reward + discount * (1.0 - done) * next_value
-}
-
-/// Checkpointable tensors of every optimiser, prefixed by optimiser name.
-pub fn optimizer_tensors(agent: &ExpoFt) -> (BTreeMap<String, Tensor>, BTreeMap<String, u64>) {
-    let mut tensors = BTreeMap::new();
-    let mut steps = BTreeMap::new();
-    for (name, opt) in agent.optimizers() {
-        let (state, step) = opt.state();
-        for (k, t) in state {
-            tensors.insert(format!("{name}/{k}"), t);
-        }
-        steps.insert(name.to_string(), step);
-    }
-    (tensors, steps)
 }

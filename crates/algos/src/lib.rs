@@ -1,8 +1,11 @@
 //! Learning algorithms on tch.
 
 pub mod adam;
+pub mod agent;
 pub mod augment;
 pub mod expo_ft;
+
+pub use agent::{optimizer_tensors, Agent, Metrics, Policy, Published, Sampler};
 
 use thiserror::Error;
 

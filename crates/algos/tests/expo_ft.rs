@@ -207,7 +207,7 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
 
 #[test]
 fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
-    use expo_algos::expo_ft::Acting;
+    use expo_algos::Policy;
     let _t = torch_lock();
     let (mut agent, obs) = tiny_agent();
     let mut copy = agent.acting_copy(7).unwrap();
@@ -215,7 +215,7 @@ fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     // Same weights and the same RNG state: the same decision, bit for bit.
     let same = |agent: &mut ExpoFt, copy: &mut expo_algos::expo_ft::OtfPolicy| {
         *copy.rng_mut() = agent.rng().clone();
-        let (a, b) = (agent.act(&obs).unwrap(), Acting::act(copy, &obs).unwrap());
+        let (a, b) = (agent.act(&obs).unwrap(), Policy::act(copy, &obs).unwrap());
         (a.chunk == b.chunk && a.q == b.q, a.chunk, b.chunk)
     };
     let (eq, a, b) = same(&mut agent, &mut copy);
@@ -234,8 +234,8 @@ fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     assert_eq!(second.version(), 1);
     *second.rng_mut() = copy.rng_mut().clone();
     let (x, y) = (
-        Acting::act(&mut second, &obs).unwrap(),
-        Acting::act(&mut copy, &obs).unwrap(),
+        Policy::act(&mut second, &obs).unwrap(),
+        Policy::act(&mut copy, &obs).unwrap(),
     );
     assert_eq!(x.chunk, y.chunk);
 }

@@ -4,7 +4,8 @@
 
 use std::path::PathBuf;
 
-use expo_algos::expo_ft::{Acting, ChunkBatch, ExpoFt, ExpoFtConfig, Layout, ObsTensors};
+use expo_algos::expo_ft::{ChunkBatch, ExpoFt, ExpoFtConfig, Layout, ObsTensors};
+use expo_algos::Policy;
 use expo_pi05::policy::Pi05PolicyConfig;
 use expo_pi05::{Pi05, Pi05Config};
 use tch::{Device, Kind, Tensor};

@@ -20,7 +20,7 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use expo_algos::expo_ft::{optimizer_tensors, AgentCounters, ExpoFt};
+use expo_algos::{optimizer_tensors, Agent};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
@@ -35,7 +35,8 @@ pub const CHECKPOINT_VERSION: u32 = 2;
 #[serde(deny_unknown_fields)]
 struct StateFile {
     version: u32,
-    agent: AgentCounters,
+    /// The method's counters and RNG state.
+    agent: serde_json::Value,
     optimizer_steps: BTreeMap<String, u64>,
     trainer: TrainerState,
     /// CRC-32 of each tensor file, by file name (absent in checkpoints
@@ -53,9 +54,9 @@ fn torch(what: String) -> impl FnOnce(tch::TchError) -> LearnerError {
 }
 
 /// Writes a checkpoint of `agent` and `trainer` to `dir` (replacing any).
-pub fn save(
+pub fn save<A: Agent>(
     dir: &Path,
-    agent: &ExpoFt,
+    agent: &A,
     trainer: &TrainerState,
     config: &TrainConfig,
 ) -> Result<(), LearnerError> {
@@ -192,7 +193,7 @@ pub fn load_config(dir: &Path) -> Result<TrainConfig, LearnerError> {
 
 /// Restores `agent` (built with the checkpoint's config) and returns the
 /// trainer state.
-pub fn load(dir: &Path, agent: &mut ExpoFt) -> Result<TrainerState, LearnerError> {
+pub fn load<A: Agent>(dir: &Path, agent: &mut A) -> Result<TrainerState, LearnerError> {
     let text = fs::read(dir.join("state.json"))
         .map_err(io(format!("read {}", dir.join("state.json").display())))?;
     let state: StateFile = serde_json::from_slice(&text)
@@ -242,6 +243,8 @@ pub fn load(dir: &Path, agent: &mut ExpoFt) -> Result<TrainerState, LearnerError
         })?;
         opt.load_state(per.get(name).unwrap_or(&empty), step)?;
     }
-    agent.restore_counters(state.agent);
+    agent
+        .restore_counters(state.agent)
+        .map_err(|e| LearnerError::Checkpoint(format!("{}/state.json: {e}", dir.display())))?;
     Ok(state.trainer)
 }

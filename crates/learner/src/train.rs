@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
-use expo_algos::expo_ft::{Acting, Decision, ExpoFt, Layout, OtfPolicy, UpdateInfo};
+use expo_algos::expo_ft::{Decision, ExpoFt, Layout};
+use expo_algos::{Agent, Metrics, Policy, Published};
 use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord,
 };
@@ -107,8 +108,10 @@ pub struct EpisodeMetrics {
     /// two behind under the asynchronous one.
     #[serde(default)]
     pub acting_version: u64,
+    /// The method's figures of the last update round, by name (none
+    /// before the first round).
     #[serde(flatten)]
-    pub update: Option<UpdateInfo>,
+    pub update: Metrics,
     pub wall_s: f64,
 }
 
@@ -137,12 +140,12 @@ pub struct EvalOutcome {
 /// Runs `trials` evaluation episodes without interventions, on the fixed
 /// evaluation seeds.
 pub fn evaluate(
-    agent: &mut dyn Acting,
+    agent: &mut dyn Policy,
     env: &mut dyn Env,
     trials: usize,
     base_only: bool,
 ) -> Result<EvalOutcome, LearnerError> {
-    let c = agent.config().replan;
+    let c = agent.replan();
     let a = env.action_spec().dim();
     let (mut successes, mut steps, mut progress) = (0, 0usize, 0.0f64);
     let mut failed = Vec::new();
@@ -186,7 +189,7 @@ pub fn evaluate(
 /// The learner of one run: models, replay, schedule, evaluation,
 /// checkpoints and metrics. It is the [`Link`] its actors talk to; `run`
 /// joins it to a simulated actor in the same process.
-pub struct Trainer {
+pub struct Trainer<A: Agent = ExpoFt> {
     cfg: TrainConfig,
     out: PathBuf,
     /// The in-process actor, built by the first `run` (a server never
@@ -198,20 +201,20 @@ pub struct Trainer {
     task: String,
     /// Locked by the update thread for one round at a time under the
     /// asynchronous schedule; uncontended otherwise.
-    agent: Arc<Mutex<ExpoFt>>,
+    agent: Arc<Mutex<A>>,
     /// Read-locked per minibatch by update rounds.
     buffer: Arc<RwLock<ReplayBuffer>>,
     /// The update thread of the asynchronous schedule, while it runs.
-    updater: Option<Updater>,
+    updater: Option<Updater<A>>,
     /// What evaluations act with under the asynchronous schedule: a copy of
     /// the published policy taken when the evaluation starts.
-    eval_policy: Option<OtfPolicy>,
+    eval_policy: Option<A::Published>,
     state: TrainerState,
     metrics: MetricsLog,
     evals: MetricsLog,
     started: Instant,
     bar: Option<ProgressBar>,
-    last_update: Option<UpdateInfo>,
+    last_update: Option<Metrics>,
     /// Online episodes being recorded, by actor name.
     open: BTreeMap<String, OpenEpisode>,
     /// The live session of each remote actor that said hello.
@@ -224,7 +227,7 @@ pub struct Trainer {
     _run_lock: std::fs::File,
 }
 
-impl Trainer {
+impl Trainer<ExpoFt> {
     /// Opens a run directory: fresh (refusing one that already holds a
     /// checkpoint) or, with `resume`, from its checkpoint when it has one
     /// (and fresh when it has none, so `--resume` is always safe to pass).
@@ -364,10 +367,12 @@ impl Trainer {
             _run_lock: run_lock,
         })
     }
+}
 
+impl<A: Agent> Trainer<A> {
     /// The agent (under the asynchronous schedule this waits for the
     /// update round in progress).
-    pub fn agent(&self) -> MutexGuard<'_, ExpoFt> {
+    pub fn agent(&self) -> MutexGuard<'_, A> {
         lock(&self.agent)
     }
 
@@ -502,7 +507,7 @@ impl Trainer {
                 agent.rng(),
                 n,
             )?;
-            loss = agent.sft_step(&batch)?;
+            loss = agent.imitation_step(&batch)?;
             if let Some(b) = &bar {
                 b.set_position(i as u64 + 1);
                 if i % 50 == 0 {
@@ -563,7 +568,7 @@ impl Trainer {
         }
         checkpoint::save(
             &self.out.join("checkpoint"),
-            &self.agent(),
+            &*self.agent(),
             &state,
             &self.cfg,
         )
@@ -573,7 +578,7 @@ impl Trainer {
     fn update_rounds(&mut self, rounds: usize) -> Result<(), LearnerError> {
         let sampling = Sampling::new(&self.cfg, self.agent().layout().cameras.clone());
         for _ in 0..rounds {
-            let info = sampling.round(&mut lock(&self.agent), &self.buffer)?;
+            let info = sampling.round(&mut *lock(&self.agent), &self.buffer)?;
             self.last_update = Some(info);
         }
         Ok(())
@@ -758,7 +763,7 @@ impl Trainer {
         }
         m.updates = self.updates();
         m.acting_version = self.acting_version();
-        m.update = self.last_update.clone();
+        m.update = self.last_update.clone().unwrap_or_default();
         m.wall_s = self.wall();
         self.metrics.write(&m).map_err(|e| LearnerError::Io {
             what: "write metrics.jsonl".into(),
@@ -1040,7 +1045,7 @@ fn count_remote_steps_since(
 
 /// The learner's side of the actor route, by actor name: what the server
 /// calls for remote actors and [`Link`] for the in-process one.
-impl Trainer {
+impl<A: Agent> Trainer<A> {
     /// Starts `actor`'s next episode; an episode it left open is closed as
     /// truncated first. `actor_episode` is the actor's own number for it
     /// (remote actors; stored with the episode).
@@ -1253,7 +1258,7 @@ impl Trainer {
             q_acting: s.q_sum / s.decisions.max(1) as f64,
             updates: 0,
             acting_version: 0,
-            update: None,
+            update: Metrics::new(),
             wall_s: 0.0,
         };
         // The writer made it durable (a buffer without a store has none).
@@ -1306,7 +1311,7 @@ impl Trainer {
     }
 }
 
-impl Link for Trainer {
+impl<A: Agent> Link for Trainer<A> {
     fn begin_episode(
         &mut self,
         seed_of: &dyn Fn(u64) -> u64,

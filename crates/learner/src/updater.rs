@@ -20,7 +20,8 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock, RwLockReadGuard, Rw
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use expo_algos::expo_ft::{BatchPurpose, ExpoFt, OtfPolicy, UpdateInfo};
+use expo_algos::expo_ft::BatchPurpose;
+use expo_algos::{Agent, Metrics};
 use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
 
 use crate::sampling::sample_batch;
@@ -60,12 +61,12 @@ impl Sampling {
     }
 
     /// One update round on the whole buffer, read-locked per minibatch.
-    pub(crate) fn round(
+    pub(crate) fn round<A: Agent>(
         &self,
-        agent: &mut ExpoFt,
+        agent: &mut A,
         buffer: &RwLock<ReplayBuffer>,
-    ) -> Result<UpdateInfo, LearnerError> {
-        Ok(agent.update(|rng, n, purpose| {
+    ) -> Result<Metrics, LearnerError> {
+        Ok(agent.update_round(&mut |rng, n, purpose| {
             let from = match purpose {
                 BatchPurpose::Critic => SampleFrom::All,
                 BatchPurpose::Base => self.base_from,
@@ -85,22 +86,22 @@ impl Sampling {
 }
 
 /// What the learner thread and the update thread share.
-pub(crate) struct Shared {
+pub(crate) struct Shared<A: Agent> {
     stop: AtomicBool,
     /// Online env steps recorded so far (written by the learner thread).
     pub(crate) online_steps: AtomicU64,
     /// Update rounds done so far.
     pub(crate) updates: AtomicU64,
-    pub(crate) last_update: Mutex<Option<UpdateInfo>>,
+    pub(crate) last_update: Mutex<Option<Metrics>>,
     /// A trainer state to checkpoint with the agent, newest wins.
     pub(crate) pending: Mutex<Option<TrainerState>>,
     /// The published acting policy.
-    pub(crate) policy: Mutex<OtfPolicy>,
+    pub(crate) policy: Mutex<A::Published>,
 }
 
 /// The running update thread.
-pub(crate) struct Updater {
-    pub(crate) shared: Arc<Shared>,
+pub(crate) struct Updater<A: Agent> {
+    pub(crate) shared: Arc<Shared<A>>,
     handle: Option<JoinHandle<Result<(), LearnerError>>>,
 }
 
@@ -114,10 +115,10 @@ pub(crate) struct Plan {
     pub(crate) config: TrainConfig,
 }
 
-impl Updater {
+impl<A: Agent> Updater<A> {
     /// Publishes the agent's current weights and starts the thread.
     pub(crate) fn start(
-        agent: Arc<Mutex<ExpoFt>>,
+        agent: Arc<Mutex<A>>,
         buffer: Arc<RwLock<ReplayBuffer>>,
         online_steps: u64,
         seed: u64,
@@ -172,7 +173,7 @@ impl Updater {
     }
 }
 
-impl Drop for Updater {
+impl<A: Agent> Drop for Updater<A> {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::SeqCst);
         if let Some(h) = self.handle.take() {
@@ -181,10 +182,10 @@ impl Drop for Updater {
     }
 }
 
-fn update_loop(
-    agent: &Mutex<ExpoFt>,
+fn update_loop<A: Agent>(
+    agent: &Mutex<A>,
     buffer: &RwLock<ReplayBuffer>,
-    shared: &Shared,
+    shared: &Shared<A>,
     plan: &Plan,
     seed: u64,
 ) -> Result<(), LearnerError> {
@@ -196,7 +197,7 @@ fn update_loop(
         {
             let mut a = lock(agent);
             if a.updates() < steps.saturating_sub(plan.from_step) / every {
-                let info = plan.sampling.round(&mut a, buffer)?;
+                let info = plan.sampling.round(&mut *a, buffer)?;
                 a.publish_into(&mut spare)?;
                 shared.updates.store(a.updates(), Ordering::SeqCst);
                 *lock(&shared.last_update) = Some(info);
@@ -204,7 +205,7 @@ fn update_loop(
             }
             let pending = lock(&shared.pending).take();
             if let Some(state) = pending {
-                checkpoint::save(&plan.checkpoint_dir, &a, &state, &plan.config)?;
+                checkpoint::save(&plan.checkpoint_dir, &*a, &state, &plan.config)?;
                 saved = true;
             }
         }

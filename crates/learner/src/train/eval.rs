@@ -1,0 +1,126 @@
+//! Evaluation: fixed-seed trials without interventions, of the base policy
+//! alone or of the whole agent, logged to `evals.jsonl`.
+
+use super::*;
+
+/// What an evaluation measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOutcome {
+    pub successes: usize,
+    /// The trials that failed, as (index, best task progress): trial `i`
+    /// uses evaluation seed `EVAL_SEED_BASE + i`, so a failure can be
+    /// replayed and looked at.
+    pub failed: Vec<(usize, f32)>,
+    pub mean_length: f64,
+    /// Mean over trials of the best task progress reached (0 far from the
+    /// cube, 1 above it, 2 down at grasp height, 3 holding, 4 lifted): how
+    /// far the failures got.
+    pub mean_progress: f64,
+}
+
+/// Runs `trials` evaluation episodes without interventions, on the fixed
+/// evaluation seeds.
+pub fn evaluate(
+    agent: &mut dyn Policy,
+    env: &mut dyn Env,
+    trials: usize,
+    base_only: bool,
+) -> Result<EvalOutcome, LearnerError> {
+    let c = agent.replan();
+    let a = env.action_spec().dim();
+    let (mut successes, mut steps, mut progress) = (0, 0usize, 0.0f64);
+    let mut failed = Vec::new();
+    for i in 0..trials {
+        let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
+        let mut best = 0.0f32;
+        'episode: loop {
+            let chunk = if base_only {
+                agent.act_base(&obs)?
+            } else {
+                agent.act(&obs)?.chunk
+            };
+            for k in 0..c {
+                let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;
+                steps += 1;
+                obs = t.observation;
+                // Task progress where the env is the built-in sim (0 elsewhere).
+                if let Some(sim) = env.sim().and_then(|s| s.downcast_ref::<CubePick>()) {
+                    best = best.max(expo_sim::intervention::progress(sim.state(), sim.config()));
+                }
+                if t.terminated || t.truncated {
+                    successes += usize::from(t.success);
+                    if !t.success {
+                        failed.push((i, best));
+                    }
+                    progress += f64::from(best);
+                    break 'episode;
+                }
+            }
+        }
+    }
+    let n = trials.max(1) as f64;
+    Ok(EvalOutcome {
+        successes,
+        failed,
+        mean_length: steps as f64 / n,
+        mean_progress: progress / n,
+    })
+}
+
+impl<A: Agent> Trainer<A> {
+    pub(super) fn record_eval(&mut self, rec: EvalRecord) -> Result<(), LearnerError> {
+        self.evals.write(&rec).map_err(|e| LearnerError::Io {
+            what: "write evals.jsonl".into(),
+            source: e,
+        })?;
+        self.state.evals.push(rec);
+        Ok(())
+    }
+
+    /// Evaluates the current policy; true when every trial succeeded.
+    pub(super) fn evaluate_now(&mut self) -> Result<bool, LearnerError> {
+        if self
+            .state
+            .evals
+            .last()
+            .is_some_and(|e| e.online_steps == self.state.online_steps && e.policy == "expo-ft")
+        {
+            return Ok(false);
+        }
+        let trials = self.cfg.eval.trials;
+        if self.updater.is_some() && self.eval_policy.is_none() {
+            let seed = mix(self.cfg.seed, STREAM_EVAL, self.state.online_steps);
+            let p = self.agent().acting_copy(seed)?;
+            self.eval_policy = Some(p);
+        }
+        let out = match (&self.updater, self.eval_policy.as_mut()) {
+            // Asynchronous: the published weights as they are now.
+            (Some(u), Some(p)) => {
+                p.copy_from(&lock(&u.shared.policy))?;
+                evaluate(p, &mut self.eval_env, trials, false)?
+            }
+            _ => evaluate(&mut *lock(&self.agent), &mut self.eval_env, trials, false)?,
+        };
+        let successes = out.successes;
+        self.say(format!(
+            "eval at {} online steps ({:.1} robot minutes): {successes}/{trials}",
+            self.state.online_steps,
+            self.state.online_steps as f64 / f64::from(self.eval_env.control_hz()) / 60.0
+        ));
+        if let Some(bar) = &self.bar {
+            bar.set_message(format!("last eval {successes}/{trials}"));
+        }
+        let rec = EvalRecord {
+            online_steps: self.state.online_steps,
+            successes,
+            trials,
+            mean_length: out.mean_length,
+            mean_progress: out.mean_progress,
+            policy: "expo-ft".into(),
+            wall_s: self.wall(),
+            failed: out.failed.iter().map(|(i, _)| *i).collect(),
+        };
+        self.record_eval(rec)?;
+        Ok(successes == trials)
+    }
+}

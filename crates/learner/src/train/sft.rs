@@ -1,0 +1,124 @@
+//! The phase before the first online episode: scripted-expert
+//! demonstrations, then imitation (SFT) of the base policy on them.
+
+use super::*;
+
+/// Where demonstrations are recorded.
+enum DemoEnv {
+    Sim(Box<CubePick>),
+    Gym(Normalized),
+}
+
+/// A gym demonstration that has not ended by then is cut off.
+const GYM_DEMO_MAX_STEPS: usize = 1000;
+
+impl<A: Agent> Trainer<A> {
+    /// Records scripted-expert demonstrations until the buffer holds enough.
+    pub(super) fn collect_demos(&mut self) -> Result<(), LearnerError> {
+        let want = self.cfg.demos.episodes;
+        let mut attempt = 0u64;
+        // The demonstrator's own env (seeded resets make the demos the same
+        // whichever instance records them).
+        let mut demo_env = match &self.cfg.gym {
+            None => DemoEnv::Sim(Box::new(CubePick::new(self.cfg.task.clone())?)),
+            Some(g) => DemoEnv::Gym(Normalized::new(Box::new(
+                expo_gym::GymEnv::spawn(&g.bridge)
+                    .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
+            ))),
+        };
+        while self.buffer().num_episodes(SampleFrom::Demonstrations) < want {
+            if attempt > 20 * want as u64 {
+                return Err(LearnerError::Config(format!(
+                    "the expert failed {attempt} attempts at recording {want} demonstrations: \
+                     lower demos.noise ({}) or raise task.time_limit ({} ticks)",
+                    self.cfg.demos.noise, self.cfg.task.time_limit
+                )));
+            }
+            let seed = mix(self.cfg.seed, STREAM_DEMO, attempt);
+            let mut expert = ScriptedExpert::new(
+                self.cfg.demos.noise,
+                mix(self.cfg.seed, STREAM_EXPERT, attempt),
+            )?;
+            attempt += 1;
+            let meta = EpisodeMeta {
+                id: self.buffer().next_episode_id(),
+                task: self.task.clone(),
+                kind: EpisodeKind::Demonstration,
+                seed,
+                actor: None,
+            };
+            let noise_seed = mix(self.cfg.seed, STREAM_EXPERT, attempt);
+            let episode = match (&mut demo_env, &self.cfg.gym) {
+                (DemoEnv::Gym(env), Some(g)) => {
+                    g.demo.episode(env, meta, noise_seed, GYM_DEMO_MAX_STEPS)?
+                }
+                (DemoEnv::Sim(env), _) => expert_episode(env, &mut expert, meta)?,
+                (DemoEnv::Gym(_), None) => {
+                    return Err(LearnerError::Config("a gym demo env without [gym]".into()))
+                }
+            };
+            if episode.success() {
+                self.buffer_mut().insert(episode)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub(super) fn sft(&mut self) -> Result<(), LearnerError> {
+        let steps = self.cfg.sft.steps;
+        let bar = self.bar.as_ref().map(|_| {
+            let b = ProgressBar::new(steps as u64);
+            b.set_style(
+                ProgressStyle::with_template("   sft [{bar:28}] {pos}/{len} steps {elapsed} {msg}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            b
+        });
+        let spec = self.cfg.agent.chunk_spec();
+        let mut agent = lock(&self.agent);
+        let cameras = agent.layout().cameras.clone();
+        let n = self.cfg.agent.batch_size;
+        let mut loss = 0.0;
+        for i in 0..steps {
+            let batch = sample_batch(
+                &read(&self.buffer),
+                &spec,
+                SampleFrom::Demonstrations,
+                None,
+                &cameras,
+                agent.rng(),
+                n,
+            )?;
+            loss = agent.imitation_step(&batch)?;
+            if let Some(b) = &bar {
+                b.set_position(i as u64 + 1);
+                if i % 50 == 0 {
+                    b.set_message(format!("loss {loss:.4}"));
+                }
+            }
+        }
+        if let Some(b) = bar {
+            b.finish_and_clear();
+        }
+        let out = evaluate(&mut *agent, &mut self.eval_env, self.cfg.eval.trials, true)?;
+        drop(agent);
+        let successes = out.successes;
+        let rec = EvalRecord {
+            online_steps: 0,
+            successes,
+            trials: self.cfg.eval.trials,
+            mean_length: out.mean_length,
+            mean_progress: out.mean_progress,
+            policy: "sft".into(),
+            wall_s: self.wall(),
+            failed: out.failed.iter().map(|(i, _)| *i).collect(),
+        };
+        self.say(format!(
+            "SFT ({steps} steps, final loss {loss:.4}): {successes}/{} on evaluation",
+            self.cfg.eval.trials
+        ));
+        self.record_eval(rec)?;
+        self.state.phase = Phase::Online;
+        self.checkpoint()
+    }
+}

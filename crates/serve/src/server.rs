@@ -9,6 +9,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use expo_algos::expo_ft::Decision;
+use expo_algos::Agent;
 use expo_core::{Observation, ObservationSpec, StepRecord};
 use expo_learner::actor::{ActingStats, EpisodeEnd, Link};
 use expo_learner::train::Phase;
@@ -140,7 +141,7 @@ impl Server {
     /// Binds, prepares the learner (demos, SFT when the run is new) and
     /// starts the learner thread. Refuses a non-loopback address without an
     /// API key.
-    pub fn bind(mut trainer: Trainer, opts: ServeOptions) -> Result<Self, ServeError> {
+    pub fn bind<A: Agent>(mut trainer: Trainer<A>, opts: ServeOptions) -> Result<Self, ServeError> {
         if !opts.bind.ip().is_loopback() && opts.api_key.as_deref().is_none_or(str::is_empty) {
             return Err(ServeError::Config(format!(
                 "listening on {} (not loopback) requires an API key (--api-key or \
@@ -794,8 +795,8 @@ fn ask(
 }
 
 /// The learner thread: owns the trainer; serves jobs in arrival order.
-fn learner_thread(
-    mut trainer: Trainer,
+fn learner_thread<A: Agent>(
+    mut trainer: Trainer<A>,
     jobs: Receiver<Job>,
     grace: Duration,
     exit_when_done: bool,
@@ -937,8 +938,8 @@ fn learner_thread(
     result
 }
 
-fn handle(
-    trainer: &mut Trainer,
+fn handle<A: Agent>(
+    trainer: &mut Trainer<A>,
     actor: &str,
     msg: ActorMessage,
     stats: &mut BTreeMap<String, ActorStats>,

@@ -4,19 +4,44 @@
 
 use super::*;
 
+/// Builds a method's agent for a run from the run's config (seed, device,
+/// the method's settings) and the task's layout.
+pub type MakeAgent<A> = dyn Fn(&TrainConfig, Layout) -> Result<A, LearnerError>;
+
 impl Trainer<ExpoFt> {
-    /// Opens a run directory: fresh (refusing one that already holds a
-    /// checkpoint) or, with `resume`, from its checkpoint when it has one
-    /// (and fresh when it has none, so `--resume` is always safe to pass).
-    /// A directory this call created is removed again if opening fails.
+    /// Opens a run directory for EXPO-FT (see [`Trainer::open_with`]).
     pub fn open(
         cfg: TrainConfig,
         out: &Path,
         resume: bool,
         progress: bool,
     ) -> Result<Self, LearnerError> {
+        Self::open_with(cfg, out, resume, progress, &|cfg, layout| {
+            Ok(ExpoFt::new(
+                cfg.agent.clone(),
+                layout,
+                cfg.seed,
+                cfg.device.tch()?,
+            )?)
+        })
+    }
+}
+
+impl<A: Agent> Trainer<A> {
+    /// Opens a run directory: fresh (refusing one that already holds a
+    /// checkpoint) or, with `resume`, from its checkpoint when it has one
+    /// (and fresh when it has none, so `--resume` is always safe to pass).
+    /// `make` builds the method's agent; the learner knows nothing else of
+    /// it. A directory this call created is removed again if opening fails.
+    pub fn open_with(
+        cfg: TrainConfig,
+        out: &Path,
+        resume: bool,
+        progress: bool,
+        make: &MakeAgent<A>,
+    ) -> Result<Self, LearnerError> {
         let created = !out.exists();
-        let opened = Self::open_in(cfg, out, resume, progress);
+        let opened = Self::open_in(cfg, out, resume, progress, make);
         if opened.is_err() && created {
             let _ = std::fs::remove_dir_all(out);
         }
@@ -28,6 +53,7 @@ impl Trainer<ExpoFt> {
         out: &Path,
         resume: bool,
         progress: bool,
+        make: &MakeAgent<A>,
     ) -> Result<Self, LearnerError> {
         let ckpt_dir = out.join("checkpoint");
         let existing = checkpoint::locate(&ckpt_dir);
@@ -57,7 +83,7 @@ impl Trainer<ExpoFt> {
         let eval_env = make_env(&cfg)?;
         let task = task_name(&cfg);
         let layout = Layout::new(eval_env.observation_spec(), eval_env.action_spec());
-        let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
+        let mut agent = make(&cfg, layout)?;
         let header = StoreHeader::new(
             &task,
             eval_env.observation_spec().clone(),

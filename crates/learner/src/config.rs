@@ -221,12 +221,12 @@ mod tests {
         let mut back = fading.clone();
         back.human.mode = default.human.mode;
         assert_eq!(back, default);
-        let on_track = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/adaptive-on-track.toml"
+        let lifted = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/adaptive-lifted.toml"
         ))
         .unwrap();
-        assert_eq!(on_track.human.hand_back, Some(expo_sim::HandBack::OnTrack));
-        let mut back = on_track.clone();
+        assert_eq!(lifted.human.hand_back, expo_sim::HandBack::Lifted);
+        let mut back = lifted.clone();
         back.human.hand_back = default.human.hand_back;
         assert_eq!(back, default);
         let rate = TrainConfig::from_toml(include_str!("../../../configs/ablations/rate-40.toml"))

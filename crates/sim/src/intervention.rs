@@ -6,12 +6,14 @@
 //!   watches an episode with the probability that the policy failed
 //!   recently (the share of the last `window` online episodes that failed
 //!   or needed a person), takes over when progress stalls for `patience`
-//!   ticks (a missed grasp, a wrong heading), and hands back only once the
-//!   grasp is secure (holding the cube, lifted by `hand_back_lift` of the
-//!   lift height); it stops once `budget_steps` human steps are spent.
+//!   ticks (a missed grasp, a wrong heading); it stops once `budget_steps`
+//!   human steps are spent.
 //! - `fading`, the earlier behaviour, for comparison: the watch
-//!   probability fades linearly to zero over `fade_steps` online steps, and
-//!   the human hands back as soon as the gripper is on track above the cube.
+//!   probability fades linearly to zero over `fade_steps` online steps.
+//!
+//! Either way it hands back where `hand_back` says: on track above the cube
+//! (the default: the policy does the grasp itself) or once the grasp is
+//! secure (holding the cube, lifted `hand_back_lift` of the lift height).
 
 use expo_core::Action;
 use rand::Rng;
@@ -22,11 +24,13 @@ use crate::cube_pick::CubePickState;
 use crate::expert::{Phase, ScriptedExpert};
 
 /// Where the simulated human lets go of the robot.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum HandBack {
     /// As soon as the gripper is on track above the cube (descending,
-    /// closing or lifting in the expert's plan): the policy does the grasp.
+    /// closing or lifting in the expert's plan): the policy does the grasp
+    /// itself, the skill it fails most.
+    #[default]
     OnTrack,
     /// Once the cube is held and lifted `hand_back_lift` of the way: the
     /// human does the grasp.
@@ -66,9 +70,8 @@ pub struct HumanConfig {
     pub window: u32,
     /// `adaptive`: human steps allowed over the whole run.
     pub budget_steps: u64,
-    /// Where the human hands back; absent: the mode's own (`fading`:
-    /// on track above the cube, `adaptive`: lifted).
-    pub hand_back: Option<HandBack>,
+    /// Where the human hands back (both modes).
+    pub hand_back: HandBack,
     /// With `hand_back = "lifted"`: the human hands back once holding the
     /// cube this far up, as a share of the lift height (0: once held).
     pub hand_back_lift: f32,
@@ -90,7 +93,7 @@ impl Default for HumanConfig {
             initial_budget: 1.0,
             window: 10,
             budget_steps: 1200,
-            hand_back: None,
+            hand_back: HandBack::OnTrack,
             hand_back_lift: 0.25,
             fade_steps: 6000,
             noise_std: 0.05,
@@ -261,10 +264,7 @@ impl SimulatedHuman {
 
     /// Where the human lets go (see [`HandBack`]).
     pub fn hand_back(&self) -> HandBack {
-        self.cfg.hand_back.unwrap_or(match self.cfg.mode {
-            HumanMode::Fading => HandBack::OnTrack,
-            HumanMode::Adaptive => HandBack::Lifted,
-        })
+        self.cfg.hand_back
     }
 
     /// Whether the robot is where the human lets go: on track above the
@@ -364,10 +364,13 @@ mod tests {
     }
 
     #[test]
-    fn adaptive_hands_back_only_once_the_grasp_is_secure() {
+    fn lifted_hands_back_only_once_the_grasp_is_secure() {
         let mut env = CubePick::new(cfg()).unwrap();
         env.reset(2).unwrap();
-        let hc = HumanConfig::default();
+        let hc = HumanConfig {
+            hand_back: HandBack::Lifted,
+            ..HumanConfig::default()
+        };
         assert_eq!(hc.mode, HumanMode::Adaptive);
         let switches = switches_over_an_idle_policy(&hc, &mut env);
         assert!(switches.len() >= 2, "{switches:?}");
@@ -379,13 +382,11 @@ mod tests {
     }
 
     #[test]
-    fn the_hand_back_point_is_chosen_apart_from_the_watch_rule() {
+    fn the_default_hands_back_on_track_before_the_grasp() {
         let mut env = CubePick::new(cfg()).unwrap();
         env.reset(2).unwrap();
-        let hc = HumanConfig {
-            hand_back: Some(HandBack::OnTrack),
-            ..HumanConfig::default()
-        };
+        let hc = HumanConfig::default();
+        assert_eq!(hc.hand_back, HandBack::OnTrack);
         let switches = switches_over_an_idle_policy(&hc, &mut env);
         assert!(switches.len() >= 2, "{switches:?}");
         // Handed back on track above the cube, before any grasp: the policy
@@ -393,17 +394,13 @@ mod tests {
         let back = switches[1];
         assert!(!back.2, "handed back holding the cube: {switches:?}");
         assert!((1.0..3.0).contains(&back.1), "{switches:?}");
-        let h = SimulatedHuman::new(hc, 0).unwrap();
-        assert_eq!(h.hand_back(), HandBack::OnTrack);
-        let lifted = SimulatedHuman::new(HumanConfig::default(), 0).unwrap();
-        assert_eq!(lifted.hand_back(), HandBack::Lifted);
-        let fading = HumanConfig {
-            mode: HumanMode::Fading,
+        let lifted = HumanConfig {
+            hand_back: HandBack::Lifted,
             ..HumanConfig::default()
         };
         assert_eq!(
-            SimulatedHuman::new(fading, 0).unwrap().hand_back(),
-            HandBack::OnTrack
+            SimulatedHuman::new(lifted, 0).unwrap().hand_back(),
+            HandBack::Lifted
         );
     }
 

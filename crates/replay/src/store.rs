@@ -381,7 +381,7 @@ impl EpisodeStore {
     pub fn quarantine(&self, id: u64) -> Result<Quarantined, StoreError> {
         let path = self.episode_path(id);
         let bytes = fs::read(&path).map_err(io_err("read", &path))?;
-        let intact_steps = intact_prefix(&bytes).steps;
+        let intact_steps = intact_steps(&bytes);
         let dir = self.dir.join(QUARANTINE_DIR);
         fs::create_dir_all(&dir).map_err(io_err("create directory", &dir))?;
         let name = path
@@ -589,23 +589,13 @@ fn next_intact_record(bytes: &[u8], from: usize) -> Option<usize> {
     None
 }
 
-/// The intact records at the start of a file, read as far as they go.
-struct Prefix {
-    meta: Option<EpisodeMeta>,
-    steps: usize,
-}
-
-fn intact_prefix(bytes: &[u8]) -> Prefix {
-    let mut prefix = Prefix {
-        meta: None,
-        steps: 0,
-    };
-    let _ = walk_records(bytes, |_, record| match record {
-        Record::Begin(m) => prefix.meta = Some(m),
-        Record::Step(_) => prefix.steps += 1,
-        Record::End { .. } => {}
+/// Steps readable at the start of a file, before any damage.
+fn intact_steps(bytes: &[u8]) -> usize {
+    let mut steps = 0;
+    let _ = walk_records(bytes, |_, record| {
+        steps += usize::from(matches!(record, Record::Step(_)));
     });
-    prefix
+    steps
 }
 
 /// Where the walk over a file's records stopped.

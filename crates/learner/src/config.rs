@@ -146,6 +146,39 @@ impl Default for EvalConfig {
 }
 
 impl TrainConfig {
+    /// A run of seconds for tests and smoke checks: 16x16 cameras,
+    /// 24-tick episodes, 2 demonstrations, 3 SFT steps, one update round
+    /// per episode of 2 minibatches of 4, nets of width 16 or less.
+    pub fn tiny() -> Self {
+        let mut cfg = Self::default();
+        cfg.task.image_size = 16;
+        cfg.task.time_limit = 24;
+        cfg.demos.episodes = 2;
+        cfg.sft.steps = 3;
+        cfg.online.steps = 200;
+        cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
+        cfg.online.updates_after_episodes = 0;
+        cfg.eval.trials = 1;
+        cfg.eval.every = 40;
+        let a = &mut cfg.agent;
+        a.horizon = 4;
+        a.replan = 4;
+        a.num_samples = 2;
+        a.utd = 2;
+        a.batch_size = 4;
+        a.flow_steps = 2;
+        a.critic.members = 2;
+        a.critic.hidden = vec![16];
+        a.edit.hidden = vec![16];
+        a.critic_encoder.image.filters = 4;
+        a.critic_encoder.image.out_dim = 8;
+        a.critic_encoder.proprio_dim_out = 8;
+        a.base.horizon = 4;
+        a.base.hidden = vec![16];
+        a.base.encoder = a.critic_encoder.clone();
+        cfg
+    }
+
     pub fn from_file(path: &Path) -> Result<Self, LearnerError> {
         let text = std::fs::read_to_string(path).map_err(|e| LearnerError::Io {
             what: format!("read config {}", path.display()),

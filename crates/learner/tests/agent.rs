@@ -171,19 +171,10 @@ impl Mean {
 }
 
 fn tiny() -> TrainConfig {
-    let mut cfg = TrainConfig::default();
-    cfg.task.image_size = 16;
-    cfg.task.time_limit = 24;
-    cfg.demos.episodes = 2;
-    cfg.sft.steps = 3;
+    let mut cfg = TrainConfig::tiny();
     cfg.online.steps = 96;
     cfg.online.schedule = Schedule::PerEpisode { rounds: 2 };
-    cfg.online.updates_after_episodes = 0;
-    cfg.eval.trials = 1;
     cfg.eval.every = 1000;
-    cfg.agent.horizon = 4;
-    cfg.agent.replan = 4;
-    cfg.agent.base.horizon = 4;
     cfg
 }
 

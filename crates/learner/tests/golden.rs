@@ -17,34 +17,14 @@ use expo_learner::{Limits, Schedule, TrainConfig, Trainer};
 fn config() -> TrainConfig {
     let mut cfg = TrainConfig {
         seed: 11,
-        ..TrainConfig::default()
+        ..TrainConfig::tiny()
     };
-    cfg.task.image_size = 16;
-    cfg.task.time_limit = 24;
-    cfg.demos.episodes = 2;
-    cfg.sft.steps = 3;
     cfg.online.steps = 160;
     cfg.online.schedule = Schedule::PerStep { every: 10 };
     cfg.online.updates_after_episodes = 1;
     cfg.eval.trials = 2;
     cfg.eval.every = 60;
-    let a = &mut cfg.agent;
-    a.horizon = 4;
-    a.replan = 4;
-    a.num_samples = 2;
-    a.utd = 2;
-    a.batch_size = 4;
-    a.base_steps = 2;
-    a.flow_steps = 2;
-    a.critic.members = 2;
-    a.critic.hidden = vec![16];
-    a.edit.hidden = vec![16];
-    a.critic_encoder.image.filters = 4;
-    a.critic_encoder.image.out_dim = 8;
-    a.critic_encoder.proprio_dim_out = 8;
-    a.base.horizon = 4;
-    a.base.hidden = vec![16];
-    a.base.encoder = a.critic_encoder.clone();
+    cfg.agent.base_steps = 2;
     cfg
 }
 

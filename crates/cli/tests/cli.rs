@@ -3,6 +3,8 @@
 use std::path::Path;
 use std::process::Command;
 
+mod common;
+
 fn expo_ft(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_expo-ft"))
         .args(args)
@@ -124,36 +126,7 @@ fn bad_config_and_bad_arguments_are_clear_errors() {
 fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("tiny.toml");
-    std::fs::write(
-        &cfg,
-        r#"
-[task]
-image_size = 16
-time_limit = 40
-[demos]
-episodes = 2
-[sft]
-steps = 2
-[online]
-steps = 40
-schedule = { kind = "per-episode", rounds = 1 }
-[eval]
-trials = 2
-every = 40
-[agent]
-horizon = 4
-replan = 4
-num_samples = 2
-utd = 1
-batch_size = 4
-flow_steps = 2
-critic = { members = 2, hidden = [8] }
-edit = { hidden = [8] }
-critic_encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } }
-base = { horizon = 4, hidden = [8], encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } } }
-"#,
-    )
-    .unwrap();
+    std::fs::write(&cfg, common::TINY).unwrap();
     let out = tmp.path().join("run");
     let args = [
         "train",

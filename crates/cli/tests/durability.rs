@@ -7,32 +7,7 @@
 use std::path::Path;
 use std::process::Command;
 
-const TINY: &str = r#"
-[task]
-image_size = 16
-time_limit = 40
-[demos]
-episodes = 2
-[sft]
-steps = 2
-[online]
-steps = 80
-schedule = { kind = "per-episode", rounds = 1 }
-[eval]
-trials = 1
-every = 40
-[agent]
-horizon = 4
-replan = 4
-num_samples = 2
-utd = 1
-batch_size = 4
-flow_steps = 2
-critic = { members = 2, hidden = [8] }
-edit = { hidden = [8] }
-critic_encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } }
-base = { horizon = 4, hidden = [8], encoder = { proprio_dim_out = 4, image = { filters = 4, out_dim = 4 } } }
-"#;
+mod common;
 
 /// (syscall, first argument's path) of each traced line, in order.
 fn calls(trace: &str) -> Vec<(String, String)> {
@@ -67,7 +42,12 @@ fn durability_syscalls_come_in_the_order_that_makes_acknowledged_data_survive() 
     }
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("tiny.toml");
-    std::fs::write(&cfg, TINY).unwrap();
+    // Two online episodes or more, so that checkpoints are swapped twice.
+    let tiny = common::TINY
+        .replace("[online]\nsteps = 40", "[online]\nsteps = 80")
+        .replace("trials = 2", "trials = 1");
+    assert_ne!(tiny, common::TINY);
+    std::fs::write(&cfg, tiny).unwrap();
     let run = tmp.path().join("run");
     let trace = tmp.path().join("trace.txt");
     let status = Command::new("strace")

@@ -49,6 +49,23 @@ if [ ! -f "$gym_stamp" ]; then
   touch "$gym_stamp"
 fi
 
+# TensorBoard's own reader (PyPI: tensorboard, protobuf, absl-py; numpy comes
+# from .deps/gym), for the test that reads a run's tb/ events back the way
+# TensorBoard does: PYTHONPATH=.deps/tensorboard:.deps/gym. No server parts.
+tensorboard_version=2.20.0
+protobuf_version=5.29.3
+absl_version=2.1.0
+tb="$deps/tensorboard"
+tb_stamp="$deps/setup-tensorboard-$tensorboard_version.ok"
+if [ ! -f "$tb_stamp" ]; then
+  echo "setup: installing tensorboard $tensorboard_version (reader only) into $tb" >&2
+  rm -rf "$tb" "$deps"/setup-tensorboard-*.ok
+  "$python" -m pip install --root-user-action=ignore --disable-pip-version-check --no-warn-script-location \
+    --quiet --no-deps --target "$tb" "tensorboard==$tensorboard_version" \
+    "protobuf==$protobuf_version" "absl-py==$absl_version"
+  touch "$tb_stamp"
+fi
+
 if [ -f "$stamp" ] && [ -f "$target/torch/lib/libtorch.so" ]; then
   exit 0
 fi

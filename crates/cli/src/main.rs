@@ -55,6 +55,14 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
     },
+    /// Write runs' TensorBoard events (<run>/tb/) from their metrics.jsonl
+    /// and evals.jsonl (training writes them as it goes; this is for runs
+    /// from before, or after editing the JSON lines).
+    Tensorboard {
+        /// Run directories.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+    },
     /// Record scripted-expert demonstrations into an episode store.
     CollectDemos(demos::CollectArgs),
     /// Render a stored episode to an animated GIF (both cameras side by side).
@@ -92,6 +100,16 @@ fn main() -> Result<()> {
         Command::Plot { run } => {
             expo_learner::write_curves(&run)?;
             println!("wrote {}", run.join("curves.png").display());
+            Ok(())
+        }
+        Command::Tensorboard { runs } => {
+            for run in &runs {
+                let file = expo_learner::write_tensorboard(run)?;
+                println!("wrote {}", file.display());
+            }
+            if let Some(parent) = runs[0].parent() {
+                println!("view: tensorboard --logdir {}", parent.display());
+            }
             Ok(())
         }
         Command::CollectDemos(args) => demos::collect(&args),

@@ -9,12 +9,14 @@ pub mod sampling;
 pub mod state;
 pub mod streams;
 pub mod task;
+pub mod tensorboard;
 pub mod train;
 mod updater;
 
 pub use config::{Schedule, TrainConfig};
 pub use train::{
-    evaluate, quarantine_damaged, write_curves, EvalOutcome, Limits, TrainSummary, Trainer,
+    evaluate, quarantine_damaged, write_curves, write_tensorboard, EvalOutcome, Limits,
+    TrainSummary, Trainer,
 };
 
 use thiserror::Error;

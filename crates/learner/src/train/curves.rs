@@ -1,4 +1,5 @@
-//! `curves.png`: the success rate and the intervention rate over a run.
+//! `curves.png`: the success rate and the intervention rate over a run;
+//! `tb/`: TensorBoard's copy of the run's metrics.
 
 use super::*;
 
@@ -67,6 +68,24 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
         what: "write curves.png".into(),
         source: e,
     })
+}
+
+/// Rewrites `<run>/tb/` (TensorBoard events) from the run's
+/// `metrics.jsonl` and `evals.jsonl`, for a run that is not live (it takes
+/// the run's lock); returns the events file written.
+pub fn write_tensorboard(run: &Path) -> Result<PathBuf, LearnerError> {
+    if !run.join("metrics.jsonl").exists() && !run.join("evals.jsonl").exists() {
+        return Err(LearnerError::Config(format!(
+            "{} has neither metrics.jsonl nor evals.jsonl: expected a run directory",
+            run.display()
+        )));
+    }
+    let _lock = super::open::lock_run_dir(run)?;
+    let w = crate::tensorboard::rewrite(run).map_err(|e| LearnerError::Io {
+        what: format!("write {}", run.join(crate::tensorboard::TB_DIR).display()),
+        source: e,
+    })?;
+    Ok(w.path().to_path_buf())
 }
 
 impl<A: Agent> Trainer<A> {

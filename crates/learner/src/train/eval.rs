@@ -73,6 +73,7 @@ impl<A: Agent> Trainer<A> {
             what: "write evals.jsonl".into(),
             source: e,
         })?;
+        self.mirror_to_tensorboard("eval", &rec)?;
         self.state.evals.push(rec);
         Ok(())
     }

@@ -50,7 +50,7 @@ mod eval;
 mod open;
 mod sft;
 
-pub use curves::write_curves;
+pub use curves::{write_curves, write_tensorboard};
 use episodes::OpenEpisode;
 pub use episodes::{SessionStart, LOCAL_ACTOR};
 pub use eval::{evaluate, EvalOutcome};
@@ -160,6 +160,8 @@ pub struct Trainer<A: Agent = ExpoFt> {
     state: TrainerState,
     metrics: MetricsLog,
     evals: MetricsLog,
+    /// `<run>/tb/`: the same rows as TensorBoard scalars.
+    tb: crate::tensorboard::EventWriter,
     started: Instant,
     bar: Option<ProgressBar>,
     last_update: Option<Metrics>,
@@ -221,6 +223,22 @@ impl<A: Agent> Trainer<A> {
 
     fn buffer_mut(&self) -> RwLockWriteGuard<'_, ReplayBuffer> {
         write(&self.buffer)
+    }
+
+    /// Writes `row` (a metrics or evaluation row) to `<run>/tb/` too.
+    fn mirror_to_tensorboard<T: serde::Serialize>(
+        &mut self,
+        prefix: &str,
+        row: &T,
+    ) -> Result<(), LearnerError> {
+        let path = self.tb.path().display().to_string();
+        let io = |source| LearnerError::Io {
+            what: format!("write {path}"),
+            source,
+        };
+        let value = serde_json::to_value(row).map_err(|e| io(std::io::Error::other(e)))?;
+        self.tb.row_now(prefix, &value).map_err(io)?;
+        Ok(())
     }
 
     fn wall(&self) -> f64 {
@@ -457,6 +475,7 @@ impl<A: Agent> Trainer<A> {
             what: "write metrics.jsonl".into(),
             source: e,
         })?;
+        self.mirror_to_tensorboard("train", &m)?;
         if let Some(bar) = &self.bar {
             bar.set_position(self.state.online_steps.min(self.cfg.online.steps));
         }

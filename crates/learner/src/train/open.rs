@@ -112,6 +112,10 @@ impl<A: Agent> Trainer<A> {
         }
         let metrics = open_log(out, "metrics.jsonl")?;
         let evals = open_log(out, "evals.jsonl")?;
+        let tb = crate::tensorboard::rewrite(out).map_err(|e| LearnerError::Io {
+            what: format!("write {}", out.join(crate::tensorboard::TB_DIR).display()),
+            source: e,
+        })?;
         let bar = progress.then(|| steps_bar(cfg.online.steps));
         Ok(Self {
             cfg,
@@ -126,6 +130,7 @@ impl<A: Agent> Trainer<A> {
             state,
             metrics,
             evals,
+            tb,
             started: Instant::now(),
             bar,
             last_update: None,
@@ -140,7 +145,7 @@ impl<A: Agent> Trainer<A> {
 
 /// Takes `<run>/LOCK` (an advisory lock): two trainers writing one replay
 /// and one checkpoint would interleave their files.
-fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
+pub(super) fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
     let path = out.join("LOCK");
     let file = std::fs::OpenOptions::new()
         .create(true)

@@ -13,9 +13,12 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// TensorBoard's reading of `events`: (file_version, [(step, tag, value)]),
-/// or the exit code and stderr of the reader when it refuses the file.
-fn tensorboard_reads(events: &Path) -> Result<(String, Vec<(i64, String, f64)>), (i32, String)> {
+/// `(step, tag, value)` as TensorBoard's scalars dashboard reads it.
+type Scalar = (i64, String, f64);
+
+/// TensorBoard's reading of `events`: (file_version, scalars), or the exit
+/// code and stderr of the reader when it refuses the file.
+fn tensorboard_reads(events: &Path) -> Result<(String, Vec<Scalar>), (i32, String)> {
     let root = root();
     let path = std::env::join_paths([root.join(".deps/tensorboard"), root.join(".deps/gym")])
         .expect("paths without ':'");

@@ -1,13 +1,17 @@
-//! Line charts as PNG, drawn by hand (an 8x8 bitmap font for the labels), so
-//! training curves need no plotting stack: success and intervention rate
-//! against online steps, like the paper's training plots.
+//! Line charts as PNG with `plotters`: panels in a grid (two per row),
+//! each with its title and legend above the plot area (so the legend never
+//! covers a curve), axes with round ticks and labels, and a light grid. The
+//! font is embedded (Ubuntu Light, from `epaint_default_fonts`), so no
+//! system fonts are needed.
 
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
+use std::sync::Once;
 
 use expo_core::Image;
-use font8x8::UnicodeFonts;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
 
 #[derive(Clone, Debug)]
 pub struct Series {
@@ -15,217 +19,211 @@ pub struct Series {
     pub color: [u8; 3],
     /// (x, y) points, x ascending.
     pub points: Vec<(f64, f64)>,
+    /// Marks every point (for sparse series such as evaluations).
+    pub markers: bool,
+}
+
+impl Series {
+    /// A line through `points`, without markers.
+    pub fn line(name: &str, color: [u8; 3], points: Vec<(f64, f64)>) -> Self {
+        Self {
+            name: name.into(),
+            color,
+            points,
+            markers: false,
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
 pub struct Panel {
     pub title: String,
     pub x_label: String,
-    /// Fixed y range; `None` fits the data.
+    pub y_label: String,
+    /// Fixed y range; `None` fits the data (with a 5% margin).
     pub y_range: Option<(f64, f64)>,
     pub series: Vec<Series>,
 }
 
-const PANEL_W: u32 = 420;
-const PANEL_H: u32 = 300;
-const MARGIN_L: u32 = 52;
-const MARGIN_R: u32 = 14;
-const MARGIN_T: u32 = 26;
-const MARGIN_B: u32 = 40;
-const BG: [u8; 3] = [255, 255, 255];
-const AXIS: [u8; 3] = [40, 40, 40];
-const GRID: [u8; 3] = [225, 225, 225];
+/// One panel's size in pixels.
+pub const PANEL_W: u32 = 560;
+pub const PANEL_H: u32 = 360;
+/// The strip above each plot area that holds the title and the legend.
+const HEADER_H: u32 = 52;
+const FONT: &str = "sans-serif";
 
-struct Canvas {
-    w: u32,
-    h: u32,
-    data: Vec<u8>,
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // The bytes are a valid TrueType font shipped inside the crate; if
+        // registration ever failed, text would not draw and `render` says so.
+        let _ = plotters::style::register_font(
+            FONT,
+            FontStyle::Normal,
+            epaint_default_fonts::UBUNTU_LIGHT,
+        );
+    });
 }
 
-impl Canvas {
-    fn new(w: u32, h: u32) -> Self {
-        Self {
-            w,
-            h,
-            data: BG.repeat((w * h) as usize),
-        }
-    }
-
-    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as u32) < self.w && (y as u32) < self.h {
-            let i = ((y as u32 * self.w + x as u32) * 3) as usize;
-            self.data[i..i + 3].copy_from_slice(&c);
-        }
-    }
-
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3], thick: i64) {
-        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-        for k in 0..=n {
-            let t = k as f64 / n as f64;
-            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
-            for dx in 0..thick {
-                for dy in 0..thick {
-                    self.put(x.round() as i64 + dx, y.round() as i64 + dy, c);
-                }
-            }
-        }
-    }
-
-    fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
-        for (k, ch) in s.chars().enumerate() {
-            let glyph = font8x8::BASIC_FONTS
-                .get(ch)
-                .unwrap_or(font8x8::BASIC_FONTS.get('?').unwrap_or([0; 8]));
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8 {
-                    if bits & (1 << col) != 0 {
-                        self.put(x + k as i64 * 8 + col, y + row as i64, c);
-                    }
-                }
-            }
-        }
-    }
-}
-
-fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
-    let span = (hi - lo).max(1e-12);
-    let raw = span / n as f64;
-    let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
-        .iter()
-        .map(|m| m * mag)
-        .find(|s| span / s <= n as f64)
-        .unwrap_or(10.0 * mag);
-    let first = (lo / step - 1e-9).ceil() as i64;
-    let last = (hi / step + 1e-9).floor() as i64;
-    // Multiples of a round step, rounded to the step's precision.
-    let digits = (-step.log10().floor()).max(0.0) as i32 + 1;
-    let scale = 10f64.powi(digits);
-    (first..=last)
-        .map(|k| (k as f64 * step * scale).round() / scale)
-        .collect()
-}
-
-fn fmt_tick(v: f64) -> String {
+/// Tick labels: `2.5k`, `10k`, `0.2`, `3`.
+pub fn fmt_tick(v: f64) -> String {
     if v.abs() >= 1000.0 {
         let k = v / 1000.0;
-        if k.fract().abs() < 1e-9 {
+        if (k - k.round()).abs() < 1e-9 {
             format!("{k:.0}k")
         } else {
             format!("{k:.1}k")
         }
-    } else if v.fract().abs() < 1e-9 {
+    } else if (v - v.round()).abs() < 1e-9 {
         format!("{v:.0}")
-    } else {
+    } else if (v * 10.0 - (v * 10.0).round()).abs() < 1e-9 {
         format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
     }
 }
 
-fn draw_panel(canvas: &mut Canvas, ox: u32, panel: &Panel) {
-    let pts = panel.series.iter().flat_map(|s| s.points.iter());
+/// The x and y ranges that show every point of `panel` (y: the fixed
+/// range when given), never empty.
+pub fn ranges(panel: &Panel) -> ((f64, f64), (f64, f64)) {
     let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in pts {
-        x_lo = x_lo.min(x);
-        x_hi = x_hi.max(x);
-        y_lo = y_lo.min(y);
-        y_hi = y_hi.max(y);
+    for &(x, y) in panel.series.iter().flat_map(|s| s.points.iter()) {
+        if x.is_finite() && y.is_finite() {
+            x_lo = x_lo.min(x);
+            x_hi = x_hi.max(x);
+            y_lo = y_lo.min(y);
+            y_hi = y_hi.max(y);
+        }
     }
     if x_lo > x_hi {
         (x_lo, x_hi, y_lo, y_hi) = (0.0, 1.0, 0.0, 1.0);
     }
-    if let Some((lo, hi)) = panel.y_range {
-        (y_lo, y_hi) = (lo, hi);
-    }
     if x_hi - x_lo < 1e-9 {
         x_hi = x_lo + 1.0;
     }
-    if y_hi - y_lo < 1e-9 {
-        y_hi = y_lo + 1.0;
-    }
-    let (px0, py0) = ((ox + MARGIN_L) as f64, MARGIN_T as f64);
-    let (pw, ph) = (
-        (PANEL_W - MARGIN_L - MARGIN_R) as f64,
-        (PANEL_H - MARGIN_T - MARGIN_B) as f64,
-    );
-    let sx = |x: f64| px0 + (x - x_lo) / (x_hi - x_lo) * pw;
-    let sy = |y: f64| py0 + ph - (y - y_lo) / (y_hi - y_lo) * ph;
-    for t in nice_ticks(y_lo, y_hi, 5) {
-        canvas.line((px0, sy(t)), (px0 + pw, sy(t)), GRID, 1);
-        let label = fmt_tick(t);
-        canvas.text(
-            px0 as i64 - 6 - 8 * label.len() as i64,
-            sy(t) as i64 - 4,
-            &label,
-            AXIS,
-        );
-    }
-    for t in nice_ticks(x_lo, x_hi, 5) {
-        canvas.line((sx(t), py0), (sx(t), py0 + ph), GRID, 1);
-        let label = fmt_tick(t);
-        canvas.text(
-            sx(t) as i64 - 4 * label.len() as i64,
-            (py0 + ph) as i64 + 6,
-            &label,
-            AXIS,
-        );
-    }
-    canvas.line((px0, py0), (px0, py0 + ph), AXIS, 1);
-    canvas.line((px0, py0 + ph), (px0 + pw, py0 + ph), AXIS, 1);
-    canvas.text(px0 as i64, 8, &panel.title, AXIS);
-    let xl = &panel.x_label;
-    canvas.text(
-        (px0 + pw / 2.0) as i64 - 4 * xl.len() as i64,
-        (PANEL_H - 14) as i64,
-        xl,
-        AXIS,
-    );
-    for (k, s) in panel.series.iter().enumerate() {
-        for w in s.points.windows(2) {
-            canvas.line(
-                (sx(w[0].0), sy(w[0].1)),
-                (sx(w[1].0), sy(w[1].1)),
-                s.color,
-                2,
-            );
+    match panel.y_range {
+        Some(r) => (y_lo, y_hi) = r,
+        None => {
+            if y_hi - y_lo < 1e-9 {
+                (y_lo, y_hi) = (y_lo - 0.5, y_hi + 0.5);
+            }
+            let pad = 0.05 * (y_hi - y_lo);
+            (y_lo, y_hi) = (y_lo - pad, y_hi + pad);
         }
-        if let [only] = s.points.as_slice() {
-            canvas.line(
-                (sx(only.0), sy(only.1)),
-                (sx(only.0), sy(only.1)),
-                s.color,
-                3,
-            );
-        }
-        // Legend, top right.
-        let lx = (px0 + pw) as i64 - 8 * s.name.len() as i64 - 24;
-        let ly = py0 as i64 + 6 + 12 * k as i64;
-        canvas.line(
-            (lx as f64, ly as f64 + 3.0),
-            (lx as f64 + 14.0, ly as f64 + 3.0),
-            s.color,
-            2,
-        );
-        canvas.text(lx + 18, ly, &s.name, AXIS);
     }
+    ((x_lo, x_hi), (y_lo, y_hi))
 }
 
-/// Draws panels side by side into one image.
-pub fn render(panels: &[Panel]) -> Image {
+fn rgb(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    panel: &Panel,
+) -> Result<(), String> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| format!("{e:?}");
+    let (header, body) = area.split_vertically(HEADER_H);
+    let title = (FONT, 20).into_font().color(&BLACK);
+    header
+        .draw(&Text::new(panel.title.clone(), (14, 6), title))
+        .map_err(err)?;
+    // The legend: a row of (swatch, name) under the title.
+    let legend = (FONT, 15).into_font().color(&RGBColor(40, 40, 40));
+    let mut x = 14i32;
+    for s in &panel.series {
+        let color = rgb(s.color);
+        header
+            .draw(&PathElement::new(
+                vec![(x, 39), (x + 22, 39)],
+                color.stroke_width(3),
+            ))
+            .map_err(err)?;
+        if s.markers {
+            header
+                .draw(&Circle::new((x + 11, 39), 3, color.filled()))
+                .map_err(err)?;
+        }
+        header
+            .draw(&Text::new(s.name.clone(), (x + 28, 31), legend.clone()))
+            .map_err(err)?;
+        let (w, _) = header.estimate_text_size(&s.name, &legend).map_err(err)?;
+        x += 28 + w as i32 + 22;
+    }
+    let ((x_lo, x_hi), (y_lo, y_hi)) = ranges(panel);
+    let mut chart = ChartBuilder::on(&body)
+        .margin_left(8)
+        .margin_right(22)
+        .margin_bottom(8)
+        .x_label_area_size(42)
+        .y_label_area_size(62)
+        .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
+        .map_err(err)?;
+    let axis_font = (FONT, 14).into_font();
+    chart
+        .configure_mesh()
+        .x_desc(panel.x_label.as_str())
+        .y_desc(panel.y_label.as_str())
+        .x_labels(7)
+        .y_labels(6)
+        .x_label_formatter(&|v| fmt_tick(*v))
+        .y_label_formatter(&|v| fmt_tick(*v))
+        .label_style(axis_font.clone())
+        .axis_desc_style(axis_font)
+        .bold_line_style(RGBColor(215, 215, 215))
+        .light_line_style(RGBColor(242, 242, 242))
+        .axis_style(RGBColor(60, 60, 60))
+        .draw()
+        .map_err(err)?;
+    for s in &panel.series {
+        let color = rgb(s.color);
+        let points: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .copied()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .collect();
+        chart
+            .draw_series(LineSeries::new(points.clone(), color.stroke_width(2)))
+            .map_err(err)?;
+        if s.markers || points.len() == 1 {
+            chart
+                .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(err)?;
+        }
+    }
+    Ok(())
+}
+
+/// Draws the panels in a grid, two per row.
+pub fn render(panels: &[Panel]) -> std::io::Result<Image> {
+    register_font();
     let n = panels.len().max(1) as u32;
-    let mut canvas = Canvas::new(PANEL_W * n, PANEL_H);
-    for (k, p) in panels.iter().enumerate() {
-        draw_panel(&mut canvas, k as u32 * PANEL_W, p);
+    let cols = n.min(2);
+    let rows = n.div_ceil(cols);
+    let (w, h) = (PANEL_W * cols, PANEL_H * rows);
+    let mut data = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut data, (w, h)).into_drawing_area();
+        let areas = root.split_evenly((rows as usize, cols as usize));
+        for (area, panel) in areas.iter().zip(panels) {
+            draw_panel(area, panel).map_err(|e| {
+                std::io::Error::other(format!("drawing panel {:?}: {e}", panel.title))
+            })?;
+        }
+        root.present()
+            .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
     }
-    Image {
-        height: canvas.h,
-        width: canvas.w,
-        data: canvas.data,
-    }
+    Ok(Image {
+        height: h,
+        width: w,
+        data,
+    })
 }
 
 /// Renders panels and writes a PNG.
 pub fn write_png(path: &Path, panels: &[Panel]) -> std::io::Result<()> {
-    write_rgb_png(path, &render(panels))
+    write_rgb_png(path, &render(panels)?)
 }
 
 /// Writes an RGB image as an 8-bit PNG.
@@ -249,38 +247,110 @@ mod tests {
         assert_eq!(fmt_tick(2500.0), "2.5k");
         assert_eq!(fmt_tick(10_000.0), "10k");
         assert_eq!(fmt_tick(0.2), "0.2");
+        assert_eq!(fmt_tick(0.25), "0.25");
         assert_eq!(fmt_tick(3.0), "3");
+        assert_eq!(fmt_tick(-1.0), "-1");
     }
 
     #[test]
-    fn ticks_are_round_and_cover_the_range() {
-        assert_eq!(nice_ticks(0.0, 1.0, 5), vec![0.0, 0.2, 0.4, 0.6, 0.8, 1.0]);
-        let t = nice_ticks(0.0, 10_000.0, 5);
-        assert_eq!(t.first(), Some(&0.0));
-        assert_eq!(t.last(), Some(&10_000.0));
-    }
-
-    #[test]
-    fn a_rising_series_is_drawn_low_left_and_high_right() {
-        let panel = Panel {
-            title: "success".into(),
-            x_label: "online steps".into(),
-            y_range: Some((0.0, 1.0)),
-            series: vec![Series {
-                name: "s".into(),
-                color: [255, 0, 0],
-                points: vec![(0.0, 0.0), (100.0, 1.0)],
-            }],
+    fn ranges_cover_the_data_and_are_never_empty() {
+        let panel = |points: Vec<(f64, f64)>, y_range| Panel {
+            title: "t".into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
+            y_range,
+            series: vec![Series::line("s", [0, 0, 0], points)],
         };
-        let img = render(&[panel]);
-        assert_eq!((img.width, img.height), (PANEL_W, PANEL_H));
-        let red = |x: u32, y: u32| img.pixel(y, x) == [255, 0, 0];
-        let x_left = MARGIN_L + 2;
-        let x_right = PANEL_W - MARGIN_R - 2;
-        let bottom = PANEL_H - MARGIN_B;
-        // Near the left end the line is near the bottom; near the right end, near the top.
-        assert!((bottom - 6..=bottom + 2).any(|y| red(x_left, y)));
-        assert!((MARGIN_T - 2..=MARGIN_T + 6).any(|y| red(x_right, y)));
-        assert!(!(MARGIN_T - 2..=MARGIN_T + 6).any(|y| red(x_left, y)));
+        let ((x0, x1), (y0, y1)) = ranges(&panel(vec![(10.0, 0.2), (90.0, 0.6)], None));
+        assert_eq!((x0, x1), (10.0, 90.0));
+        assert!(y0 < 0.2 && y0 > 0.15 && y1 > 0.6 && y1 < 0.65, "{y0} {y1}");
+        assert_eq!(
+            ranges(&panel(vec![(5.0, 1.0)], Some((0.0, 1.0)))),
+            ((5.0, 6.0), (0.0, 1.0))
+        );
+        let ((x0, x1), (y0, y1)) = ranges(&panel(vec![], None));
+        assert!(x1 > x0 && y1 > y0);
+        // A NaN point is left out, not a range of NaN.
+        let ((x0, x1), _) = ranges(&panel(vec![(1.0, f64::NAN), (2.0, 1.0), (3.0, 2.0)], None));
+        assert_eq!((x0, x1), (2.0, 3.0));
+    }
+
+    /// Where a colour appears in an image's rows `y_range` and columns
+    /// `x_range`: (min x, max x, min y, max y).
+    fn extent(
+        img: &Image,
+        c: [u8; 3],
+        x_range: std::ops::Range<u32>,
+        y_range: std::ops::Range<u32>,
+    ) -> Option<(u32, u32, u32, u32)> {
+        let mut e: Option<(u32, u32, u32, u32)> = None;
+        for y in y_range {
+            for x in x_range.clone() {
+                if img.pixel(y, x) == c {
+                    e = Some(match e {
+                        None => (x, x, y, y),
+                        Some((a, b, p, q)) => (a.min(x), b.max(x), p.min(y), q.max(y)),
+                    });
+                }
+            }
+        }
+        e
+    }
+
+    #[test]
+    fn a_rising_series_is_drawn_low_left_and_high_right_with_its_legend_above() {
+        let red = [255, 0, 0];
+        let blue = [0, 0, 255];
+        let panels = vec![
+            Panel {
+                title: "success".into(),
+                x_label: "online steps".into(),
+                y_label: "rate".into(),
+                y_range: Some((0.0, 1.0)),
+                series: vec![Series::line("rising", red, vec![(0.0, 0.0), (100.0, 1.0)])],
+            },
+            Panel {
+                title: "other".into(),
+                x_label: "online steps".into(),
+                y_label: "q".into(),
+                y_range: None,
+                series: vec![Series::line(
+                    "falling",
+                    blue,
+                    vec![(0.0, 1.0), (100.0, 0.0)],
+                )],
+            },
+        ];
+        let img = render(&panels).unwrap();
+        assert_eq!((img.width, img.height), (2 * PANEL_W, PANEL_H));
+        // The red line: in the left panel only; its legend swatch in the
+        // header strip, the curve below it.
+        let all = 0..img.height;
+        let (_, x1, _, _) = extent(&img, red, 0..img.width, all.clone()).expect("red drawn");
+        assert!(x1 < PANEL_W, "red beyond its panel: {x1}");
+        let swatch = extent(&img, red, 0..60, all.clone()).expect("legend swatch");
+        assert!(swatch.3 < HEADER_H, "legend below the header: {swatch:?}");
+        let (x0, x1, _, _) =
+            extent(&img, red, 0..img.width, HEADER_H..img.height).expect("red curve");
+        // Rising: near the plot's left edge it is low, near its right edge high.
+        let curve = |xs: std::ops::Range<u32>| {
+            let mut ys =
+                (HEADER_H..img.height).filter(|&y| xs.clone().any(|x| img.pixel(y, x) == red));
+            ys.next()
+        };
+        let left = curve(x0..x0 + 4).expect("left end");
+        let right = curve(x1 - 4..x1).expect("right end");
+        assert!(
+            left > right + 150,
+            "not rising: left y {left}, right y {right}"
+        );
+        let (b0, _, _, _) = extent(&img, blue, 0..img.width, all).expect("blue drawn");
+        assert!(b0 >= PANEL_W, "blue outside its panel: {b0}");
+        // The title's text was drawn (dark pixels in the header strip).
+        let dark = (0..HEADER_H / 2)
+            .flat_map(|y| (0..200).map(move |x| (y, x)))
+            .filter(|&(y, x)| img.pixel(y, x)[0] < 100)
+            .count();
+        assert!(dark > 30, "no title text: {dark} dark pixels");
     }
 }

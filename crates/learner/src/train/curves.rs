@@ -1,27 +1,32 @@
-//! `curves.png`: the success rate and the intervention rate over a run;
+//! `curves.png`: success, intervention rate, Q and temperature over a run;
 //! `tb/`: TensorBoard's copy of the run's metrics.
 
 use super::*;
 
-/// Draws `<run>/curves.png` from `<run>/metrics.jsonl` and `<run>/evals.jsonl`.
+/// Draws `<run>/curves.png` (success, intervention rate, Q, alpha against
+/// online steps) from `<run>/metrics.jsonl` and `<run>/evals.jsonl`.
 pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
     let rows = crate::metrics::read_lines(&run.join("metrics.jsonl")).unwrap_or_default();
     let window = 10usize;
     let get = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or(0.0);
     let xs: Vec<f64> = rows.iter().map(|r| get(r, "online_steps")).collect();
+    // The mean of the last `window` rows that have `key` (booleans as 0 or
+    // 1); rows without it (update metrics before the first round) are left
+    // out rather than read as 0.
     let rolling = |key: &str| -> Vec<(f64, f64)> {
-        let vals: Vec<f64> = rows
+        let vals: Vec<(f64, f64)> = rows
             .iter()
-            .map(|r| match &r[key] {
-                serde_json::Value::Bool(b) => f64::from(u8::from(*b)),
-                v => v.as_f64().unwrap_or(0.0),
+            .zip(&xs)
+            .filter_map(|(r, &x)| match &r[key] {
+                serde_json::Value::Bool(b) => Some((x, f64::from(u8::from(*b)))),
+                v => v.as_f64().map(|y| (x, y)),
             })
             .collect();
         (0..vals.len())
             .map(|i| {
                 let lo = i.saturating_sub(window - 1);
-                let mean = vals[lo..=i].iter().sum::<f64>() / (i - lo + 1) as f64;
-                (xs[i], mean)
+                let mean = vals[lo..=i].iter().map(|v| v.1).sum::<f64>() / (i - lo + 1) as f64;
+                (vals[i].0, mean)
             })
             .collect()
     };
@@ -35,33 +40,65 @@ pub fn write_curves(run: &Path) -> Result<(), LearnerError> {
             )
         })
         .collect();
+    let has = |key: &str| {
+        rows.iter()
+            .any(|r| r.get(key).is_some_and(|v| v.is_number()))
+    };
+    let mut q = vec![Series::line(
+        "Q of the acted chunk (10 ep)",
+        [60, 120, 230],
+        rolling("q_acting"),
+    )];
+    if has("target_mean") {
+        q.push(Series::line(
+            "TD target, round mean",
+            [140, 60, 180],
+            rolling("target_mean"),
+        ));
+    }
+    let steps = "online steps".to_string();
     let panels = [
         Panel {
             title: "success".into(),
-            x_label: "online steps".into(),
+            x_label: steps.clone(),
+            y_label: "success rate".into(),
             y_range: Some((0.0, 1.0)),
             series: vec![
+                Series::line("train (10 ep)", [60, 120, 230], rolling("success")),
                 Series {
-                    name: "train (10 ep)".into(),
-                    color: [60, 120, 230],
-                    points: rolling("success"),
-                },
-                Series {
-                    name: "eval x/30".into(),
-                    color: [220, 50, 50],
-                    points: evals,
+                    markers: true,
+                    ..Series::line("eval x/30", [220, 50, 50], evals)
                 },
             ],
         },
         Panel {
-            title: "intervention rate".into(),
-            x_label: "online steps".into(),
+            title: "interventions".into(),
+            x_label: steps.clone(),
+            y_label: "share of human steps".into(),
             y_range: Some((0.0, 1.0)),
-            series: vec![Series {
-                name: "human steps (10 ep)".into(),
-                color: [240, 120, 30],
-                points: rolling("intervention_rate"),
-            }],
+            series: vec![Series::line(
+                "human steps (10 ep)",
+                [240, 120, 30],
+                rolling("intervention_rate"),
+            )],
+        },
+        Panel {
+            title: "Q".into(),
+            x_label: steps.clone(),
+            y_label: "Q".into(),
+            y_range: None,
+            series: q,
+        },
+        Panel {
+            title: "temperature".into(),
+            x_label: steps,
+            y_label: "alpha".into(),
+            y_range: None,
+            series: if has("alpha") {
+                vec![Series::line("alpha", [40, 150, 90], rolling("alpha"))]
+            } else {
+                Vec::new()
+            },
         },
     ];
     plot::write_png(&run.join("curves.png"), &panels).map_err(|e| LearnerError::Io {

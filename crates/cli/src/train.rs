@@ -89,7 +89,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         100.0 * s.human_steps as f64 / s.online_steps.max(1) as f64
     );
     println!(
-        "files:          metrics.jsonl, evals.jsonl, curves.png, checkpoint/ in {}",
+        "files:          metrics.jsonl, evals.jsonl, curves.png, tb/ (TensorBoard), checkpoint/ in {}",
         args.out.display()
     );
     Ok(())

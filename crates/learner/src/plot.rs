@@ -171,7 +171,7 @@ fn draw_panel<DB: DrawingBackend>(
         .label_style(axis_font.clone())
         .axis_desc_style(axis_font)
         .bold_line_style(RGBColor(215, 215, 215))
-        .light_line_style(RGBColor(242, 242, 242))
+        .light_line_style(WHITE)
         .axis_style(RGBColor(60, 60, 60))
         .draw()
         .map_err(err)?;

@@ -4,6 +4,7 @@ mod bench;
 mod bench_pi05;
 mod bench_serve;
 mod demos;
+mod lerobot;
 mod media;
 mod net;
 mod qbias;
@@ -63,6 +64,11 @@ enum Command {
         #[arg(required = true)]
         runs: Vec<PathBuf>,
     },
+    /// Write a run's episodes (demos, online, human segments) as a
+    /// LeRobotDataset v3.0.
+    ExportLerobot(lerobot::ExportArgs),
+    /// Read a LeRobotDataset v3.0 into an episode store as demonstrations.
+    ImportLerobot(lerobot::ImportArgs),
     /// Record scripted-expert demonstrations into an episode store.
     CollectDemos(demos::CollectArgs),
     /// Render a stored episode to an animated GIF (both cameras side by side).
@@ -112,6 +118,8 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
+        Command::ExportLerobot(args) => lerobot::export(&args),
+        Command::ImportLerobot(args) => lerobot::import(&args),
         Command::CollectDemos(args) => demos::collect(&args),
         Command::Render(args) => media::render_episode(&args),
         Command::Bench(args) => bench::run(&args),

@@ -33,6 +33,11 @@ pub struct TrainArgs {
     /// replay/quarantine/ (every byte kept) and go on without them.
     #[arg(long, requires = "resume")]
     pub quarantine_damaged: bool,
+    /// Demonstrations from elsewhere instead of the scripted expert:
+    /// `lerobot:DIR` (a LeRobotDataset v3.0; sets the config's
+    /// `demos.lerobot`).
+    #[arg(long, value_name = "lerobot:DIR")]
+    pub demos: Option<String>,
 }
 
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -43,12 +48,18 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(seed) = args.seed {
         cfg.seed = seed;
     }
+    if let Some(d) = &args.demos {
+        let Some(dir) = d.strip_prefix("lerobot:") else {
+            anyhow::bail!("--demos {d:?}: expected lerobot:DIR (a LeRobotDataset v3.0 directory)");
+        };
+        cfg.demos.lerobot = Some(PathBuf::from(dir));
+    }
     let mut trainer = open_run(
         cfg,
         &args.out,
         Opening {
             resume: args.resume,
-            config_given: args.config.is_some() || args.seed.is_some(),
+            config_given: args.config.is_some() || args.seed.is_some() || args.demos.is_some(),
             quarantine_damaged: args.quarantine_damaged,
             progress: !args.quiet,
         },

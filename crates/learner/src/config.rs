@@ -63,6 +63,14 @@ pub struct DemoConfig {
     pub episodes: usize,
     /// The expert's action noise while demonstrating.
     pub noise: f32,
+    /// Demonstrations from a LeRobotDataset v3.0 directory instead of the
+    /// scripted expert (`expo-ft train --demos lerobot:DIR`): every episode
+    /// of it, cameras resized to the task's; `episodes` and `noise` are
+    /// then unused.
+    pub lerobot: Option<std::path::PathBuf>,
+    /// Which features become cameras, state and action (a TOML file of
+    /// `expo_lerobot::Mapping`); LeRobot's usual names when absent.
+    pub lerobot_map: Option<std::path::PathBuf>,
 }
 
 impl Default for DemoConfig {
@@ -70,6 +78,8 @@ impl Default for DemoConfig {
         Self {
             episodes: 10,
             noise: 0.1,
+            lerobot: None,
+            lerobot_map: None,
         }
     }
 }
@@ -211,8 +221,14 @@ impl TrainConfig {
             .validate()
             .map_err(|e| LearnerError::Config(format!("agent: {e}")))?;
         let bad = |m: &str| Err(LearnerError::Config(m.to_string()));
-        if self.demos.episodes == 0 {
-            return bad("demos.episodes must be at least 1: SFT needs demonstrations");
+        if self.demos.episodes == 0 && self.demos.lerobot.is_none() {
+            return bad(
+                "demos.episodes must be at least 1 (or demos.lerobot a dataset): SFT needs \
+                 demonstrations",
+            );
+        }
+        if self.demos.lerobot_map.is_some() && self.demos.lerobot.is_none() {
+            return bad("demos.lerobot_map is set without demos.lerobot");
         }
         if self.eval.trials == 0 || self.eval.every == 0 {
             return bad("eval.trials and eval.every must be at least 1");

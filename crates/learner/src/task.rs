@@ -144,6 +144,11 @@ impl Normalized {
     }
 
     /// An action in the env's units -> the unit box.
+    /// The wrapped env's own action bounds.
+    pub fn raw_action_spec(&self) -> &ActionSpec {
+        self.env.action_spec()
+    }
+
     pub fn to_unit(&self, a: &[f32]) -> Vec<f32> {
         let s = self.env.action_spec();
         a.iter()

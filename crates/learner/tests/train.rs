@@ -596,3 +596,73 @@ fn a_damaged_or_non_finite_checkpoint_is_refused_by_name() {
     );
     assert!(msg.contains("NaN or infinite"), "{msg}");
 }
+
+#[test]
+fn demonstrations_can_come_from_a_lerobot_dataset() {
+    let _torch = torch_lock();
+    // The scripted expert's demos of one tiny run, as a LeRobotDataset...
+    let first = tempfile::tempdir().unwrap();
+    let cfg = tiny();
+    let mut t = Trainer::open(cfg.clone(), first.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(0) }).unwrap();
+    let demos: Vec<expo_core::Episode> = t
+        .buffer()
+        .episodes()
+        .iter()
+        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
+        .cloned()
+        .collect();
+    assert!(!demos.is_empty());
+    drop(t);
+    let store = expo_replay::EpisodeStore::open(&first.path().join("replay")).unwrap();
+    let (obs, act) = (
+        store.header().observation_spec.clone(),
+        store.header().action_spec.clone(),
+    );
+    let dataset = first.path().join("lerobot");
+    expo_lerobot::write(&demos, &obs, &act, 10.0, None, &dataset, &|_| "pick".into()).unwrap();
+    // ... are the demonstrations of a second run, step for step.
+    let second = tempfile::tempdir().unwrap();
+    let mut cfg2 = cfg.clone();
+    cfg2.demos.lerobot = Some(dataset.clone());
+    cfg2.demos.episodes = 0;
+    let mut t = Trainer::open(cfg2, second.path(), false, false).unwrap();
+    t.run(Limits { episodes: Some(0) }).unwrap();
+    let got: Vec<expo_core::Episode> = t
+        .buffer()
+        .episodes()
+        .iter()
+        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
+        .cloned()
+        .collect();
+    assert_eq!(got.len(), demos.len());
+    for (a, b) in demos.iter().zip(&got) {
+        assert_eq!(a.steps.len(), b.steps.len());
+        for (x, y) in a.steps.iter().zip(&b.steps) {
+            assert_eq!(x.observation, y.observation);
+            assert_eq!(x.action, y.action);
+            assert_eq!(y.source, expo_core::Source::Demonstration);
+        }
+        assert!(b.success());
+    }
+    // A dataset whose actions do not fit the task is refused by name.
+    let wrong = second.path().join("wrong");
+    let narrow = expo_core::ActionSpec::symmetric_unit(&["a", "b"]);
+    let mut short = demos[0].clone();
+    for s in &mut short.steps {
+        s.action = expo_core::Action::new(s.action.as_slice()[..2].to_vec());
+    }
+    expo_lerobot::write(&[short], &obs, &narrow, 10.0, None, &wrong, &|_| {
+        "pick".into()
+    })
+    .unwrap();
+    let third = tempfile::tempdir().unwrap();
+    let mut cfg3 = cfg;
+    cfg3.demos.lerobot = Some(wrong);
+    let Err(err) = Trainer::open(cfg3, third.path(), false, false)
+        .and_then(|mut t| t.run(Limits { episodes: Some(0) }))
+    else {
+        panic!("a 2-d action dataset for a 5-d task was accepted");
+    };
+    assert!(err.to_string().contains("action"), "{err}");
+}

@@ -15,6 +15,9 @@ const GYM_DEMO_MAX_STEPS: usize = 1000;
 impl<A: Agent> Trainer<A> {
     /// Records scripted-expert demonstrations until the buffer holds enough.
     pub(super) fn collect_demos(&mut self) -> Result<(), LearnerError> {
+        if let Some(dir) = self.cfg.demos.lerobot.clone() {
+            return self.import_lerobot_demos(&dir);
+        }
         let want = self.cfg.demos.episodes;
         let mut attempt = 0u64;
         // The demonstrator's own env (seeded resets make the demos the same
@@ -61,6 +64,64 @@ impl<A: Agent> Trainer<A> {
                 self.buffer_mut().insert(episode)?;
             }
         }
+        Ok(())
+    }
+
+    /// Demonstrations from a LeRobotDataset (once: a resumed run finds
+    /// them in its replay). Cameras are resized to the task's; actions of a
+    /// gymnasium task are mapped from the env's bounds to [-1, 1] as the
+    /// policy's are.
+    fn import_lerobot_demos(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        if self.buffer().num_episodes(SampleFrom::Demonstrations) > 0 {
+            return Ok(());
+        }
+        let err = |e: expo_lerobot::LeRobotError| {
+            LearnerError::Config(format!("demos.lerobot = {}: {e}", dir.display()))
+        };
+        let mapping = match &self.cfg.demos.lerobot_map {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| LearnerError::Io {
+                    what: format!("read {}", p.display()),
+                    source: e,
+                })?;
+                expo_lerobot::Mapping::from_toml_str(&text).map_err(err)?
+            }
+            None => expo_lerobot::Mapping::default(),
+        };
+        let obs_spec = self.eval_env.observation_spec().clone();
+        let (raw_spec, normalize) = match &self.cfg.gym {
+            None => (self.eval_env.action_spec().clone(), None),
+            Some(g) => {
+                let env = Normalized::new(Box::new(
+                    expo_gym::GymEnv::spawn(&g.bridge)
+                        .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
+                ));
+                (env.raw_action_spec().clone(), Some(env))
+            }
+        };
+        let imported = expo_lerobot::read(dir, &mapping, Some((&obs_spec, &raw_spec)), &self.task)
+            .map_err(err)?;
+        if imported.episodes.is_empty() {
+            return Err(LearnerError::Config(format!(
+                "demos.lerobot = {}: the dataset has no episodes",
+                dir.display()
+            )));
+        }
+        let n = imported.episodes.len();
+        for mut episode in imported.episodes {
+            episode.meta.id = self.buffer().next_episode_id();
+            episode.meta.kind = EpisodeKind::Demonstration;
+            if let Some(env) = &normalize {
+                for step in &mut episode.steps {
+                    step.action = Action::new(env.to_unit(step.action.as_slice()));
+                }
+            }
+            self.buffer_mut().insert(episode)?;
+        }
+        eprintln!(
+            "demos: {n} episodes from the LeRobot dataset {}",
+            dir.display()
+        );
         Ok(())
     }
 

@@ -300,23 +300,66 @@ fn vector_stats(values: &[f32], dim: usize) -> Value {
     v
 }
 
-/// Image statistics per channel in [0, 1], shaped `[3, 1, 1]` as LeRobot's.
-fn image_stats(pixels: &[u8]) -> Value {
-    let values: Vec<f32> = pixels.iter().map(|&p| f32::from(p) / 255.0).collect();
-    let flat = vector_stats(&values, 3);
-    let mut out = serde_json::Map::new();
-    for (k, v) in flat.as_object().into_iter().flatten() {
-        let shaped = if k == "count" {
-            json!([pixels.len() / 3])
-        } else {
-            json!(v
-                .as_array()
-                .map(|a| a.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
-                .unwrap_or_default())
+/// Image statistics per channel in [0, 1], shaped `[3, 1, 1]` as LeRobot's,
+/// from 256-bin histograms of the RGB bytes (exact: pixels are bytes).
+fn image_stats(hist: &[[u64; 256]; 3]) -> Value {
+    let mut out: BTreeMap<&str, Vec<Value>> = BTreeMap::new();
+    let mut count = 0u64;
+    for h in hist {
+        let n: u64 = h.iter().sum();
+        count = n;
+        let v = |i: usize| i as f64 / 255.0;
+        let mean = h
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| v(i) * c as f64)
+            .sum::<f64>()
+            / n.max(1) as f64;
+        let var = h
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (v(i) - mean).powi(2) * c as f64)
+            .sum::<f64>()
+            / n.max(1) as f64;
+        // The k-th smallest value (0-based).
+        let order = |k: u64| {
+            let mut seen = 0u64;
+            for (i, &c) in h.iter().enumerate() {
+                seen += c;
+                if seen > k {
+                    return v(i);
+                }
+            }
+            v(255)
         };
-        out.insert(k.clone(), shaped);
+        let q = |p: f64| {
+            if n == 0 {
+                return 0.0;
+            }
+            let x = p * (n - 1) as f64;
+            let (lo, hi) = (order(x.floor() as u64), order(x.ceil() as u64));
+            lo + (hi - lo) * (x - x.floor())
+        };
+        let first = h.iter().position(|&c| c > 0).unwrap_or(0);
+        let last = h.iter().rposition(|&c| c > 0).unwrap_or(0);
+        let entries = [
+            ("min", v(first)),
+            ("max", v(last)),
+            ("mean", mean),
+            ("std", var.sqrt()),
+            ("q01", q(0.01)),
+            ("q10", q(0.10)),
+            ("q50", q(0.50)),
+            ("q90", q(0.90)),
+            ("q99", q(0.99)),
+        ];
+        for (k, x) in entries {
+            out.entry(k).or_default().push(json!([[x]]));
+        }
     }
-    Value::Object(out)
+    let mut v = serde_json::to_value(out).unwrap_or(Value::Null);
+    v["count"] = json!([count]);
+    v
 }
 
 /// Writes `episodes` (all of `obs`/`act`) to `out` as a LeRobotDataset
@@ -352,7 +395,7 @@ pub fn write(
     let mut all_state = Vec::new();
     let mut all_action = Vec::new();
     let mut all_reward = Vec::new();
-    let mut all_pixels: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+    let mut all_pixels: BTreeMap<String, [[u64; 256]; 3]> = BTreeMap::new();
     let flush = |rows: Rows, chunk: i64, file: i64| -> Result<()> {
         if rows.len() == 0 {
             return Ok(());
@@ -385,10 +428,14 @@ pub fn write(
                     .entry(cam.name.clone())
                     .or_default()
                     .push(format!("frame-{t:06}.png"));
-                all_pixels
+                let hist = all_pixels
                     .entry(cam.name.clone())
-                    .or_default()
-                    .extend_from_slice(&img.data);
+                    .or_insert([[0u64; 256]; 3]);
+                for px in img.data.chunks_exact(3) {
+                    for c in 0..3 {
+                        hist[c][usize::from(px[c])] += 1;
+                    }
+                }
             }
             rows.state.extend_from_slice(&step.observation.proprio);
             rows.action.extend_from_slice(step.action.as_slice());
@@ -605,6 +652,32 @@ mod tests {
         assert!((std - (2.0f64 / 3.0).sqrt()).abs() < 1e-12);
         // q10 of [1, 2, 3]: 1 + 0.2 * (2 - 1).
         assert!((s["q10"][0].as_f64().unwrap() - 1.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn image_stats_from_the_histogram_equal_the_sorted_values() {
+        let pixels: Vec<u8> = (0..300u32)
+            .map(|i| ((i * 37 + i / 7) % 256) as u8)
+            .collect();
+        let mut hist = [[0u64; 256]; 3];
+        for px in pixels.chunks_exact(3) {
+            for c in 0..3 {
+                hist[c][usize::from(px[c])] += 1;
+            }
+        }
+        let from_hist = image_stats(&hist);
+        let floats: Vec<f32> = pixels.iter().map(|&p| f32::from(p) / 255.0).collect();
+        let sorted = vector_stats(&floats, 3);
+        for k in [
+            "min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99",
+        ] {
+            for c in 0..3 {
+                let a = from_hist[k][c][0][0].as_f64().unwrap();
+                let b = sorted[k][c].as_f64().unwrap();
+                assert!((a - b).abs() < 1e-6, "{k}[{c}]: {a} vs {b}");
+            }
+        }
+        assert_eq!(from_hist["count"], json!([100]));
     }
 
     #[test]

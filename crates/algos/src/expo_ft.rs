@@ -62,7 +62,11 @@ impl BaseData {
 pub struct ExpoFtConfig {
     /// Actions per base-policy chunk, `H`.
     pub horizon: usize,
-    /// Actions executed (and scored) per decision, `C <= H`.
+    /// Actions executed (and scored) per decision, `C <= H`. Default 4: the
+    /// paper runs Cube Pick at 8, and its ablation finds 4 and 8 equal; on
+    /// the built-in cube-pick 4 scored 95 and 98 of 100 against 92 and 86
+    /// with 8 (seeds 0 and 1, docs/results.md): half the open-loop time
+    /// before the grasp.
     pub replan: usize,
     /// Base samples per decision, `N` (2N candidates with the edits).
     pub num_samples: usize,
@@ -124,7 +128,7 @@ impl Default for ExpoFtConfig {
     fn default() -> Self {
         Self {
             horizon: 8,
-            replan: 8,
+            replan: 4,
             num_samples: 8,
             edit_scale: 0.2,
             gamma: 0.99,

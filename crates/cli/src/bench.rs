@@ -180,7 +180,13 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         buffer.insert(expo_sim::expert_episode(&mut env, &mut expert, meta)?)?;
     }
     let layout = Layout::new(env.observation_spec(), env.action_spec());
-    let agent_cfg = ExpoFtConfig::default();
+    // C = 8, the paper's Cube Pick value and the shapes of the JAX reference
+    // round the figures were compared with (the default is 4 now; the round's
+    // FLOPs differ by under 1%).
+    let agent_cfg = ExpoFtConfig {
+        replan: 8,
+        ..ExpoFtConfig::default()
+    };
     let spec = agent_cfg.chunk_spec();
     let cameras = layout.cameras.clone();
     let mut agent = ExpoFt::new(agent_cfg.clone(), layout, 0, tch::Device::Cpu)?;

@@ -289,6 +289,19 @@ mod tests {
     }
 
     #[test]
+    fn the_replan_8_preset_differs_from_the_default_in_replan_only() {
+        let default = TrainConfig::default();
+        assert_eq!(default.agent.replan, 4);
+        let paper =
+            TrainConfig::from_toml(include_str!("../../../configs/ablations/replan-8.toml"))
+                .unwrap();
+        assert_eq!(paper.agent.replan, 8);
+        let mut back = paper.clone();
+        back.agent.replan = default.agent.replan;
+        assert_eq!(back, default);
+    }
+
+    #[test]
     fn the_pi05_presets_parse_with_the_papers_settings_and_read_back_equal() {
         for text in [
             include_str!("../../../configs/pi05-cube-pick.toml"),

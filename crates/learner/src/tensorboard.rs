@@ -38,6 +38,12 @@ pub const TB_DIR: &str = "tb";
 /// `tfevents`); a rewrite removes only files ending so.
 const SUFFIX: &str = ".expo-ft";
 
+/// An events file this module wrote (by its name).
+fn is_ours(path: &Path) -> bool {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    name.starts_with("events.out.tfevents.") && name.ends_with(SUFFIX)
+}
+
 /// CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), as TFRecord uses.
 pub fn crc32c(bytes: &[u8]) -> u32 {
     const fn table() -> [u32; 256] {
@@ -249,8 +255,7 @@ pub fn rewrite(run: &Path) -> io::Result<EventWriter> {
     if dir.is_dir() {
         for entry in fs::read_dir(&dir)? {
             let path = entry?.path();
-            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-            if name.starts_with("events.out.tfevents.") && name.ends_with(SUFFIX) {
+            if is_ours(&path) {
                 fs::remove_file(&path)?;
             }
         }
@@ -423,8 +428,7 @@ pub fn events_file(run: &Path) -> io::Result<Option<PathBuf>> {
     let mut found = Vec::new();
     for entry in fs::read_dir(&dir)? {
         let path = entry?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if name.starts_with("events.out.tfevents.") && name.ends_with(SUFFIX) {
+        if is_ours(&path) {
             found.push(path);
         }
     }

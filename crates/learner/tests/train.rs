@@ -597,6 +597,15 @@ fn a_damaged_or_non_finite_checkpoint_is_refused_by_name() {
     assert!(msg.contains("NaN or infinite"), "{msg}");
 }
 
+fn demonstrations(t: &Trainer) -> Vec<expo_core::Episode> {
+    t.buffer()
+        .episodes()
+        .iter()
+        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
+        .cloned()
+        .collect()
+}
+
 #[test]
 fn demonstrations_can_come_from_a_lerobot_dataset() {
     let _torch = torch_lock();
@@ -605,13 +614,7 @@ fn demonstrations_can_come_from_a_lerobot_dataset() {
     let cfg = tiny();
     let mut t = Trainer::open(cfg.clone(), first.path(), false, false).unwrap();
     t.run(Limits { episodes: Some(0) }).unwrap();
-    let demos: Vec<expo_core::Episode> = t
-        .buffer()
-        .episodes()
-        .iter()
-        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
-        .cloned()
-        .collect();
+    let demos = demonstrations(&t);
     assert!(!demos.is_empty());
     drop(t);
     let store = expo_replay::EpisodeStore::open(&first.path().join("replay")).unwrap();
@@ -628,13 +631,7 @@ fn demonstrations_can_come_from_a_lerobot_dataset() {
     cfg2.demos.episodes = 0;
     let mut t = Trainer::open(cfg2, second.path(), false, false).unwrap();
     t.run(Limits { episodes: Some(0) }).unwrap();
-    let got: Vec<expo_core::Episode> = t
-        .buffer()
-        .episodes()
-        .iter()
-        .filter(|e| e.meta.kind == expo_core::EpisodeKind::Demonstration)
-        .cloned()
-        .collect();
+    let got = demonstrations(&t);
     assert_eq!(got.len(), demos.len());
     for (a, b) in demos.iter().zip(&got) {
         assert_eq!(a.steps.len(), b.steps.len());

@@ -261,6 +261,27 @@ impl Rows {
     }
 }
 
+/// The nine statistics LeRobot keeps per dimension, in its names.
+fn stat_entries(
+    min: f64,
+    max: f64,
+    mean: f64,
+    std: f64,
+    q: &dyn Fn(f64) -> f64,
+) -> [(&'static str, f64); 9] {
+    [
+        ("min", min),
+        ("max", max),
+        ("mean", mean),
+        ("std", std),
+        ("q01", q(0.01)),
+        ("q10", q(0.10)),
+        ("q50", q(0.50)),
+        ("q90", q(0.90)),
+        ("q99", q(0.99)),
+    ]
+}
+
 /// Per-dimension statistics LeRobot keeps in `meta/stats.json` (min, max,
 /// mean, population std, count, and the quantiles q01..q99 interpolated
 /// linearly between order statistics) of `rows` values of width `dim`.
@@ -280,18 +301,11 @@ fn vector_stats(values: &[f32], dim: usize) -> Value {
             let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
             col[lo] + (col[hi] - col[lo]) * (x - lo as f64)
         };
-        let entries = [
-            ("min", col.first().copied().unwrap_or(0.0)),
-            ("max", col.last().copied().unwrap_or(0.0)),
-            ("mean", mean),
-            ("std", var.sqrt()),
-            ("q01", q(0.01)),
-            ("q10", q(0.10)),
-            ("q50", q(0.50)),
-            ("q90", q(0.90)),
-            ("q99", q(0.99)),
-        ];
-        for (k, v) in entries {
+        let (min, max) = (
+            col.first().copied().unwrap_or(0.0),
+            col.last().copied().unwrap_or(0.0),
+        );
+        for (k, v) in stat_entries(min, max, mean, var.sqrt(), &q) {
             out.entry(k).or_default().push(v);
         }
     }
@@ -342,18 +356,7 @@ fn image_stats(hist: &[[u64; 256]; 3]) -> Value {
         };
         let first = h.iter().position(|&c| c > 0).unwrap_or(0);
         let last = h.iter().rposition(|&c| c > 0).unwrap_or(0);
-        let entries = [
-            ("min", v(first)),
-            ("max", v(last)),
-            ("mean", mean),
-            ("std", var.sqrt()),
-            ("q01", q(0.01)),
-            ("q10", q(0.10)),
-            ("q50", q(0.50)),
-            ("q90", q(0.90)),
-            ("q99", q(0.99)),
-        ];
-        for (k, x) in entries {
+        for (k, x) in stat_entries(v(first), v(last), mean, var.sqrt(), &q) {
             out.entry(k).or_default().push(json!([[x]]));
         }
     }

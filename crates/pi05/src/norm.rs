@@ -2,6 +2,14 @@
 //! the normalisations pi0.5 uses: quantile (pi0.5: state and actions to
 //! [-1, 1] by their 1st and 99th percentiles) or z-score (pi0).
 //!
+//! LeRobot's pi05 policies keep the same statistics in their processor
+//! files instead: `policy_preprocessor.json` names a `normalizer_processor`
+//! step whose `state_file` (safetensors) holds `<feature>.<stat>` tensors
+//! (`observation.state.q01`, `action.q99`, ...), and LeRobot's quantile
+//! formula is `2 (x - q01) / (q99 - q01) - 1`, with its `eps` (1e-8) only
+//! where `q99 == q01`. [`load_norm_stats`] reads either; statistics read
+//! from LeRobot's files normalise by LeRobot's formula.
+//!
 //! The file: `{"norm_stats": {"state": {"mean": [...], "std": [...],
 //! "q01": [...], "q99": [...]}, "actions": {...}, ...}}`. As in openpi,
 //! normalising uses the first `dim` statistics of a `dim`-long vector;
@@ -25,6 +33,10 @@ pub struct NormStats {
     pub q01: Option<Vec<f64>>,
     #[serde(default)]
     pub q99: Option<Vec<f64>>,
+    /// Statistics from LeRobot's processor files: its quantile formula,
+    /// with this eps only where `q99 == q01`. `None`: openpi's, `+ 1e-6`.
+    #[serde(skip)]
+    pub lerobot_eps: Option<f64>,
 }
 
 #[derive(Deserialize)]
@@ -43,8 +55,23 @@ pub enum Normalization {
 
 const EPS: f64 = 1e-6;
 
-/// Reads `norm_stats.json` (a file, or a directory holding one).
+/// Reads `norm_stats.json` (a file, or a directory holding one), or
+/// LeRobot's `policy_preprocessor.json` and its normaliser's safetensors (a
+/// directory holding them, or the JSON file): LeRobot's `observation.state`
+/// and `action` become `state` and `actions`.
 pub fn load_norm_stats(path: &Path) -> Result<BTreeMap<String, NormStats>> {
+    let lerobot = if path.is_dir() {
+        path.join("policy_preprocessor.json")
+    } else {
+        path.to_path_buf()
+    };
+    if lerobot
+        .file_name()
+        .is_some_and(|n| n == "policy_preprocessor.json")
+        && lerobot.exists()
+    {
+        return load_lerobot_norm_stats(&lerobot);
+    }
     let file = if path.is_dir() {
         path.join("norm_stats.json")
     } else {
@@ -66,7 +93,13 @@ pub fn parse_norm_stats(text: &str, source: &str) -> Result<BTreeMap<String, Nor
             "expected openpi's {{\"norm_stats\": {{key: {{mean, std, q01, q99}}}}}}: {e}"
         ),
     })?;
-    for (key, s) in &parsed.norm_stats {
+    validate(&parsed.norm_stats, source)?;
+    Ok(parsed.norm_stats)
+}
+
+/// Every key's statistics have one length and are finite.
+fn validate(stats: &BTreeMap<String, NormStats>, source: &str) -> Result<()> {
+    for (key, s) in stats {
         let n = s.mean.len();
         let lens = [
             Some(s.std.len()),
@@ -92,10 +125,83 @@ pub fn parse_norm_stats(text: &str, source: &str) -> Result<BTreeMap<String, Nor
             });
         }
     }
-    Ok(parsed.norm_stats)
+    Ok(())
+}
+
+/// LeRobot's processor files (see the module docs).
+fn load_lerobot_norm_stats(json: &Path) -> Result<BTreeMap<String, NormStats>> {
+    let shown = json.display().to_string();
+    let parse = |reason: String| Pi05Error::Parse {
+        path: shown.clone(),
+        reason,
+    };
+    let text = std::fs::read_to_string(json).map_err(|source| Pi05Error::Io {
+        path: shown.clone(),
+        source,
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| parse(format!("not JSON: {e}")))?;
+    let step = v["steps"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .find(|s| s["registry_name"] == "normalizer_processor")
+        .ok_or_else(|| parse("no `normalizer_processor` step".into()))?;
+    let eps = step["config"]["eps"].as_f64().unwrap_or(1e-8);
+    let state_file = step["state_file"]
+        .as_str()
+        .ok_or_else(|| parse("the normalizer step has no `state_file`".into()))?;
+    let file = json.parent().unwrap_or(Path::new(".")).join(state_file);
+    let tensors = tch::Tensor::read_safetensors(&file).map_err(|e| Pi05Error::Parse {
+        path: file.display().to_string(),
+        reason: format!("not a safetensors file: {e}"),
+    })?;
+    let mut by_key: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+    for (name, t) in tensors {
+        let Some((feature, stat)) = name.rsplit_once('.') else {
+            continue;
+        };
+        let values = Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).flatten(0, -1))
+            .map_err(|e| parse(format!("{name}: {e}")))?;
+        by_key
+            .entry(feature.to_string())
+            .or_default()
+            .insert(stat.to_string(), values);
+    }
+    let mut out = BTreeMap::new();
+    for (lerobot_key, ours) in [("observation.state", "state"), ("action", "actions")] {
+        let Some(mut stats) = by_key.remove(lerobot_key) else {
+            continue;
+        };
+        let n = stats.get("q01").or(stats.get("mean")).map_or(0, Vec::len);
+        let s = NormStats {
+            mean: stats.remove("mean").unwrap_or_else(|| vec![0.0; n]),
+            std: stats.remove("std").unwrap_or_else(|| vec![1.0; n]),
+            q01: stats.remove("q01"),
+            q99: stats.remove("q99"),
+            lerobot_eps: Some(eps),
+        };
+        out.insert(ours.to_string(), s);
+    }
+    if out.is_empty() {
+        return Err(parse(
+            "the normalizer holds neither observation.state nor action statistics".into(),
+        ));
+    }
+    validate(&out, &shown)?;
+    Ok(out)
 }
 
 impl NormStats {
+    /// `q99 - q01` as the quantile formula divides by it.
+    fn span(&self, q01: f64, q99: f64) -> f64 {
+        match self.lerobot_eps {
+            Some(eps) if q99 == q01 => eps,
+            Some(_) => q99 - q01,
+            None => q99 - q01 + EPS,
+        }
+    }
+
     fn quantiles(&self) -> Result<(&[f64], &[f64])> {
         match (&self.q01, &self.q99) {
             (Some(a), Some(b)) => Ok((a, b)),
@@ -124,7 +230,7 @@ impl NormStats {
                 let (q01, q99) = self.quantiles()?;
                 x.iter()
                     .enumerate()
-                    .map(|(i, v)| (v - q01[i]) / (q99[i] - q01[i] + EPS) * 2.0 - 1.0)
+                    .map(|(i, v)| (v - q01[i]) / self.span(q01[i], q99[i]) * 2.0 - 1.0)
                     .collect()
             }
             Normalization::ZScore => x
@@ -146,7 +252,7 @@ impl NormStats {
                     .enumerate()
                     .map(|(i, v)| {
                         if i < n {
-                            (v + 1.0) / 2.0 * (q99[i] - q01[i] + EPS) + q01[i]
+                            (v + 1.0) / 2.0 * self.span(q01[i], q99[i]) + q01[i]
                         } else {
                             *v
                         }

@@ -42,8 +42,10 @@ pub struct Pi05PolicyConfig {
     pub checkpoint: Option<PathBuf>,
     /// The PaliGemma SentencePiece model (`paligemma_tokenizer.model`).
     pub tokenizer: PathBuf,
-    /// `norm_stats.json` (or its directory) of the checkpoint's data: state
-    /// and actions are quantile-normalised with it.
+    /// `norm_stats.json` (or its directory) of the checkpoint's data, or a
+    /// LeRobot pi05 policy directory (its `policy_preprocessor.json` and
+    /// normaliser safetensors): state and actions are quantile-normalised
+    /// with it, by the formula of whichever wrote it.
     #[serde(default)]
     pub norm_stats: Option<PathBuf>,
     /// The task instruction.

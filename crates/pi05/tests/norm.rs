@@ -61,3 +61,62 @@ fn bad_statistics_are_refused_with_the_reason() {
     let msg = parse_norm_stats(uneven, "f.json").unwrap_err().to_string();
     assert!(msg.contains("same length"), "{msg}");
 }
+
+#[test]
+fn lerobot_normaliser_files_give_lerobots_own_numbers() {
+    use std::path::Path;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lerobot-norm");
+    let golden: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).unwrap()).unwrap();
+    let vec = |k: &str| -> Vec<f64> {
+        golden[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    // The directory, or its policy_preprocessor.json, are both read.
+    for path in [dir.clone(), dir.join("policy_preprocessor.json")] {
+        let stats = expo_pi05::norm::load_norm_stats(&path).unwrap();
+        let state = stats["state"]
+            .normalize(&vec("state_in"), Normalization::Quantile)
+            .unwrap();
+        let action = stats["actions"]
+            .normalize(&vec("action_in"), Normalization::Quantile)
+            .unwrap();
+        // Exact to float32 rounding: openpi's `+ 1e-6` would be off by
+        // 7.5e-7 in the state's first value.
+        for (got, want) in state.iter().zip(vec("state_norm")) {
+            assert!((got - want).abs() < 1e-9, "state {state:?}");
+        }
+        for (got, want) in action.iter().zip(vec("action_norm")) {
+            assert!((got - want).abs() < 1e-9, "action {action:?}");
+        }
+        let mut as_openpi = stats["state"].clone();
+        as_openpi.lerobot_eps = None;
+        let other = as_openpi
+            .normalize(&vec("state_in"), Normalization::Quantile)
+            .unwrap();
+        assert!((other[0] - vec("state_norm")[0]).abs() > 1e-7, "{other:?}");
+        // Where q01 == q99 LeRobot divides by its eps (1e-8), not 1e-6 more.
+        let back = stats["actions"]
+            .unnormalize(&action, Normalization::Quantile)
+            .unwrap();
+        assert!((back[0] - vec("action_in")[0]).abs() < 1e-9, "{back:?}");
+    }
+    // openpi's file keeps openpi's formula: + 1e-6 in the denominator.
+    let openpi = parse_norm_stats(STATS, "stats").unwrap();
+    assert_eq!(openpi["state"].lerobot_eps, None);
+    // A preprocessor without a normaliser step is refused by name.
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(
+        tmp.path().join("policy_preprocessor.json"),
+        r#"{"name": "policy_preprocessor", "steps": [{"registry_name": "tokenizer_processor"}]}"#,
+    )
+    .unwrap();
+    let err = expo_pi05::norm::load_norm_stats(tmp.path())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("normalizer_processor"), "{err}");
+}

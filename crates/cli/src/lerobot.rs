@@ -111,6 +111,12 @@ pub fn import(args: &ImportArgs) -> Result<()> {
         None => expo_lerobot::Mapping::default(),
     };
     let dir = store_dir(&args.out);
+    // A run's replay has one writer at a time: not while a trainer holds it.
+    let _lock = if dir != args.out {
+        Some(expo_learner::train::lock_run_dir(&args.out)?)
+    } else {
+        None
+    };
     let t = Instant::now();
     let existing = dir
         .join("store.json")

@@ -236,3 +236,90 @@ fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
         never.display()
     );
 }
+
+#[test]
+fn demos_go_out_to_lerobot_and_back_and_a_live_run_is_not_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("demos");
+    let (ok, text) = expo_ft(&[
+        "collect-demos",
+        "--episodes",
+        "2",
+        "--out",
+        store.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let ds = tmp.path().join("ds");
+    // A bare store has no config to take the rate from.
+    let (ok, text) = expo_ft(&[
+        "export-lerobot",
+        store.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("--fps"), "{text}");
+    let (ok, text) = expo_ft(&[
+        "export-lerobot",
+        store.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--fps",
+        "10",
+    ]);
+    assert!(ok && text.contains("wrote 2 episodes"), "{text}");
+    let back = tmp.path().join("back");
+    let (ok, text) = expo_ft(&[
+        "import-lerobot",
+        ds.to_str().unwrap(),
+        "--out",
+        back.to_str().unwrap(),
+    ]);
+    assert!(ok && text.contains("imported 2 episodes"), "{text}");
+    assert_eq!(episode_files(&back), 2);
+    // Every step's observation and action are the demonstrations' own.
+    let read = |dir: &Path| {
+        let s = expo_replay::EpisodeStore::open(dir).unwrap();
+        s.load_complete().unwrap().0
+    };
+    let (a, b) = (read(&store), read(&back));
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.steps.len(), y.steps.len());
+        for (s, t) in x.steps.iter().zip(&y.steps) {
+            assert_eq!((&s.observation, &s.action), (&t.observation, &t.action));
+        }
+    }
+    // A run that a trainer holds is not written into.
+    let run = tmp.path().join("run");
+    std::fs::create_dir_all(run.join("replay/episodes")).unwrap();
+    std::fs::copy(store.join("store.json"), run.join("replay/store.json")).unwrap();
+    let lock = std::fs::File::create(run.join("LOCK")).unwrap();
+    lock.try_lock().unwrap();
+    let (ok, text) = expo_ft(&[
+        "import-lerobot",
+        ds.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("in use"), "{text}");
+    drop(lock);
+    let (ok, text) = expo_ft(&[
+        "import-lerobot",
+        ds.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok && text.contains("imported 2 episodes"), "{text}");
+    // A v2.1 dataset is refused with the conversion command.
+    let info = ds.join("meta/info.json");
+    let text21 = std::fs::read_to_string(&info)
+        .unwrap()
+        .replace("\"v3.0\"", "\"v2.1\"");
+    std::fs::write(&info, text21).unwrap();
+    let (ok, text) = expo_ft(&[
+        "import-lerobot",
+        ds.to_str().unwrap(),
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("convert_dataset_v21_to_v30"), "{text}");
+}

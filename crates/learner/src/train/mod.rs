@@ -54,7 +54,7 @@ pub use curves::{write_curves, write_tensorboard};
 use episodes::OpenEpisode;
 pub use episodes::{SessionStart, LOCAL_ACTOR};
 pub use eval::{evaluate, EvalOutcome};
-pub use open::{quarantine_damaged, MakeAgent};
+pub use open::{lock_run_dir, quarantine_damaged, MakeAgent};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of
 /// different runs and seeds are comparable.

@@ -145,7 +145,7 @@ impl<A: Agent> Trainer<A> {
 
 /// Takes `<run>/LOCK` (an advisory lock): two trainers writing one replay
 /// and one checkpoint would interleave their files.
-pub(super) fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
+pub fn lock_run_dir(out: &Path) -> Result<std::fs::File, LearnerError> {
     let path = out.join("LOCK");
     let file = std::fs::OpenOptions::new()
         .create(true)

@@ -578,6 +578,7 @@ pub fn read(
     }
 
     let any_outcome = has(&mapping.success) || has(&mapping.reward);
+    let kinds = episode_kinds(root)?;
     let mut episodes = Vec::new();
     let mut episode_tasks = Vec::new();
     for (n, info) in ds.episodes.iter().enumerate() {
@@ -594,7 +595,18 @@ pub fn read(
                 ),
             ));
         }
-        let kind = episode_kind(root, info.episode_index)?;
+        let kind = match &kinds {
+            None => EpisodeKind::Demonstration,
+            Some(k) => usize::try_from(info.episode_index)
+                .ok()
+                .and_then(|i| k.get(i).copied())
+                .ok_or_else(|| {
+                    format_err(
+                        &root.join("meta/expo-ft.json"),
+                        format!("no kind for episode {}", info.episode_index),
+                    )
+                })?,
+        };
         let mut steps: Vec<StepRecord> = rows.into_iter().map(|r| r.1).collect();
         let Some(last) = steps.last_mut() else {
             continue;
@@ -681,10 +693,10 @@ pub fn read(
 
 /// Imported episodes are demonstrations; an expo-ft export says otherwise
 /// in `meta/expo-ft.json` (`{"episode_kinds": ["Demonstration", ...]}`).
-fn episode_kind(root: &Path, episode_index: i64) -> Result<EpisodeKind> {
+fn episode_kinds(root: &Path) -> Result<Option<Vec<EpisodeKind>>> {
     let path = root.join("meta/expo-ft.json");
     if !path.exists() {
-        return Ok(EpisodeKind::Demonstration);
+        return Ok(None);
     }
     let text =
         std::fs::read_to_string(&path).map_err(io_err(format!("read {}", path.display())))?;
@@ -693,8 +705,5 @@ fn episode_kind(root: &Path, episode_index: i64) -> Result<EpisodeKind> {
         episode_kinds: Vec<EpisodeKind>,
     }
     let kinds: Kinds = serde_json::from_str(&text).map_err(|e| format_err(&path, e.to_string()))?;
-    usize::try_from(episode_index)
-        .ok()
-        .and_then(|i| kinds.episode_kinds.get(i).copied())
-        .ok_or_else(|| format_err(&path, format!("no kind for episode {episode_index}")))
+    Ok(Some(kinds.episode_kinds))
 }

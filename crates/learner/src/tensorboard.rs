@@ -200,7 +200,9 @@ impl EventWriter {
         };
         let mut scalars = Vec::new();
         flatten(prefix, row, &mut scalars);
-        scalars.retain(|(tag, _)| tag != &format!("{prefix}/online_steps"));
+        // The step is the event's own field, not a scalar.
+        let step_tag = format!("{prefix}/online_steps");
+        scalars.retain(|(tag, _)| *tag != step_tag);
         if prefix == "eval" {
             let get = |k: &str| row.get(k).and_then(Value::as_f64);
             if let (Some(s), Some(n)) = (get("successes"), get("trials")) {

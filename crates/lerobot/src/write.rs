@@ -30,6 +30,7 @@ use serde_json::{json, Value};
 
 use crate::image::encode_png;
 use crate::info::{fill_path, Feature, Info};
+use crate::read::EpisodeInfo;
 use crate::{format_err, io_err, LeRobotError, Result, CODEBASE_VERSION};
 
 /// What [`write`] wrote.
@@ -391,7 +392,7 @@ pub fn write(
     let features = features(obs, act);
     let (p, a) = (obs.proprio_dim, act.dim());
     let mut tasks: Vec<String> = Vec::new();
-    let mut ep_rows: Vec<(i64, String, i64, i64, i64, i64, i64)> = Vec::new();
+    let mut ep_rows: Vec<EpisodeInfo> = Vec::new();
     let mut rows = Rows::default();
     let (mut chunk, mut file, mut data_files) = (0i64, 0i64, 0usize);
     let mut index = 0i64;
@@ -457,15 +458,15 @@ pub fn write(
             all_reward.push(step.reward);
             index += 1;
         }
-        ep_rows.push((
-            e as i64,
-            task,
-            ep.steps.len() as i64,
-            chunk,
-            file,
-            from,
-            index,
-        ));
+        ep_rows.push(EpisodeInfo {
+            episode_index: e as i64,
+            length: ep.steps.len() as i64,
+            tasks: vec![task],
+            data_chunk: chunk,
+            data_file: file,
+            from_index: from,
+            to_index: index,
+        });
         if rows.png_bytes > DATA_FILE_MB * 1024 * 1024 {
             flush(std::mem::take(&mut rows), chunk, file)?;
             data_files += 1;
@@ -538,10 +539,9 @@ fn write_json(path: &Path, v: &Value) -> Result<()> {
     std::fs::write(path, text).map_err(io_err(format!("write {}", path.display())))
 }
 
-type EpisodeRow = (i64, String, i64, i64, i64, i64, i64);
-
-fn write_episodes_meta(out: &Path, rows: &[EpisodeRow]) -> Result<()> {
-    let ints = |f: &dyn Fn(&EpisodeRow) -> i64| -> ArrayRef {
+/// `meta/episodes/`: the rows [`crate::read::Dataset::open`] reads back.
+fn write_episodes_meta(out: &Path, rows: &[EpisodeInfo]) -> Result<()> {
+    let ints = |f: &dyn Fn(&EpisodeInfo) -> i64| -> ArrayRef {
         Arc::new(Int64Array::from(rows.iter().map(f).collect::<Vec<_>>()))
     };
     let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
@@ -550,17 +550,19 @@ fn write_episodes_meta(out: &Path, rows: &[EpisodeRow]) -> Result<()> {
         true,
     )));
     for r in rows {
-        tasks.values().append_value(&r.1);
+        for t in &r.tasks {
+            tasks.values().append_value(t);
+        }
         tasks.append(true);
     }
     let columns: Vec<(&str, ArrayRef)> = vec![
-        ("episode_index", ints(&|r| r.0)),
+        ("episode_index", ints(&|r| r.episode_index)),
         ("tasks", Arc::new(tasks.finish())),
-        ("length", ints(&|r| r.2)),
-        ("data/chunk_index", ints(&|r| r.3)),
-        ("data/file_index", ints(&|r| r.4)),
-        ("dataset_from_index", ints(&|r| r.5)),
-        ("dataset_to_index", ints(&|r| r.6)),
+        ("length", ints(&|r| r.length)),
+        ("data/chunk_index", ints(&|r| r.data_chunk)),
+        ("data/file_index", ints(&|r| r.data_file)),
+        ("dataset_from_index", ints(&|r| r.from_index)),
+        ("dataset_to_index", ints(&|r| r.to_index)),
         ("meta/episodes/chunk_index", ints(&|_| 0)),
         ("meta/episodes/file_index", ints(&|_| 0)),
     ];

@@ -602,6 +602,29 @@ impl RoundTimings {
     }
 }
 
+/// Where one decision's wall time went, in milliseconds (see
+/// [`ExpoFt::last_decision_timings`]; `expo-ft bench learner` prints them).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct DecisionTimings {
+    /// The observation made tensors.
+    pub input: f64,
+    /// The base policy's N chunks: its encoder and the flow's Euler steps.
+    pub propose: f64,
+    /// The critic's encoder on the observation.
+    pub critic_encoder: f64,
+    /// The edit policy on the N chunks, the 2N candidates' Q heads and the
+    /// choice.
+    pub edit_and_score: f64,
+    /// The chosen chunk read back (and checked finite).
+    pub output: f64,
+}
+
+impl DecisionTimings {
+    pub fn total(&self) -> f64 {
+        self.input + self.propose + self.critic_encoder + self.edit_and_score + self.output
+    }
+}
+
 /// Milliseconds since `t`.
 fn ms_since(t: std::time::Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -640,6 +663,7 @@ pub struct ExpoFt {
     rng: ChaCha8Rng,
     updates: u64,
     timings: RoundTimings,
+    decision_timings: DecisionTimings,
 }
 
 impl ExpoFt {
@@ -698,6 +722,7 @@ impl ExpoFt {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xa6e7),
             updates: 0,
             timings: RoundTimings::default(),
+            decision_timings: DecisionTimings::default(),
         })
     }
 
@@ -954,7 +979,15 @@ impl ExpoFt {
     pub fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         reseed_torch(&mut self.rng);
         let members = target_members(&mut self.rng, &self.cfg, self.device);
-        self.nets().act(obs, &members)
+        let mut timings = DecisionTimings::default();
+        let decision = self.nets().act(obs, &members, &mut timings);
+        self.decision_timings = timings;
+        decision
+    }
+
+    /// Where the last decision's time went.
+    pub fn last_decision_timings(&self) -> &DecisionTimings {
+        &self.decision_timings
     }
 
     /// The base policy alone (no critic, no edit): the SFT policy's action.
@@ -1130,20 +1163,36 @@ impl ActingNets<'_> {
     }
 
     /// One OTF decision for one observation, scored by `members` of the
-    /// target heads.
-    fn act(&self, obs: &Observation, members: &Tensor) -> Result<Decision, AgentError> {
+    /// target heads; `timings` gets where its time went.
+    fn act(
+        &self,
+        obs: &Observation,
+        members: &Tensor,
+        timings: &mut DecisionTimings,
+    ) -> Result<Decision, AgentError> {
+        let t0 = std::time::Instant::now();
         let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         let n = self.cfg.num_samples as i64;
+        timings.input = ms_since(t0);
         tch::no_grad(|| {
+            let t0 = std::time::Instant::now();
             let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
+            timings.propose = ms_since(t0);
+            let t0 = std::time::Instant::now();
             let features = self.critic.features(&t)?;
+            timings.critic_encoder = ms_since(t0);
+            let t0 = std::time::Instant::now();
             let choice = self.otf(&features, &base, members)?;
-            Ok(Decision {
+            timings.edit_and_score = ms_since(t0);
+            let t0 = std::time::Instant::now();
+            let decision = Decision {
                 chunk: finite_chunk(Vec::<f32>::try_from(&choice.chunk.view([-1]))?)?,
                 edited: choice.edited.double_value(&[0]) > 0.5,
                 q: choice.value.double_value(&[0]) as f32,
-            })
+            };
+            timings.output = ms_since(t0);
+            Ok(decision)
         })
     }
 
@@ -1299,7 +1348,8 @@ impl Policy for OtfPolicy {
     fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         reseed_torch(&mut self.rng);
         let members = target_members(&mut self.rng, &self.cfg, self.device);
-        self.nets().act(obs, &members)
+        self.nets()
+            .act(obs, &members, &mut DecisionTimings::default())
     }
     fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
         reseed_torch(&mut self.rng);

@@ -156,6 +156,9 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Decisions timed by `bench learner` (each a few milliseconds).
+const DECISION_REPS: usize = 50;
+
 fn bench_learner(args: &BenchArgs) -> Result<()> {
     use expo_algos::expo_ft::{ChunkBatch, ExpoFt, ExpoFtConfig, Layout};
     use expo_core::{EpisodeKind, EpisodeMeta};
@@ -221,10 +224,16 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         Ok(())
     })?;
     let obs = env.reset(0)?;
-    let act = time(&mut || {
+    // Decisions are short: more repetitions, and the parts of the median one.
+    let mut decisions = Vec::new();
+    agent.act(&obs)?; // warm-up
+    for _ in 0..DECISION_REPS {
         agent.act(&obs)?;
-        Ok(())
-    })?;
+        decisions.push(agent.last_decision_timings().clone());
+    }
+    decisions.sort_by(|a, b| a.total().total_cmp(&b.total()));
+    let d = decisions[decisions.len() / 2].clone();
+    let act = d.total();
     let mut parts = Vec::new();
     let round = time(&mut || {
         agent.update(|r, n, _| batch(r, n))?;
@@ -252,6 +261,19 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",
         agent_cfg.num_samples, agent_cfg.num_samples, agent_cfg.flow_steps
     );
+    println!("  where a decision goes (median decision of {DECISION_REPS}, ms and share):");
+    for (name, ms) in [
+        ("observation -> tensors", d.input),
+        ("base encoder + N flow samples", d.propose),
+        ("critic encoder", d.critic_encoder),
+        ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
+        ("chunk read back", d.output),
+    ] {
+        println!(
+            "    {name:<56} {ms:>8.2}  {:>5.1}%",
+            100.0 * ms / d.total().max(1e-9)
+        );
+    }
     let flops = Flops::of(&agent, &agent_cfg, args.image_size);
     let peak = cpu_peak_flops(i64::from(tch::get_num_threads()));
     let rate = |f: f64, ms: f64| f / (ms * 1e-3);

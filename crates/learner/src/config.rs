@@ -278,6 +278,15 @@ mod tests {
         let mut back = lifted.clone();
         back.human.hand_back = default.human.hand_back;
         assert_eq!(back, default);
+        let watch = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/watch-recent-failures.toml"
+        ))
+        .unwrap();
+        assert_eq!(watch.human.watch, expo_sim::Watch::RecentFailures);
+        assert_eq!(default.human.watch, expo_sim::Watch::Always);
+        let mut back = watch.clone();
+        back.human.watch = default.human.watch;
+        assert_eq!(back, default);
         let rate = TrainConfig::from_toml(include_str!("../../../configs/ablations/rate-40.toml"))
             .unwrap();
         assert_eq!(rate.online.schedule, Schedule::PerStep { every: 40 });

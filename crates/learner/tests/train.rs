@@ -452,6 +452,8 @@ fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
     let _torch = torch_lock();
     let mut cfg = tiny();
     cfg.human.window = 4;
+    assert_eq!(cfg.human.watch, expo_sim::Watch::Always);
+    let budget = cfg.human.budget_steps;
     let dir = tempfile::tempdir().unwrap();
     let mut t = Trainer::open(cfg, dir.path(), false, false).unwrap();
     t.run(Limits { episodes: Some(6) }).unwrap();
@@ -470,8 +472,12 @@ fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
         .map(|l| l["intervention_rate"].as_f64().unwrap() * l["length"].as_f64().unwrap())
         .sum();
     assert_eq!(recent.human_steps, human.round() as u64);
-    // The first episode is watched (nothing failed yet: initial_budget 1).
-    assert!(lines[0]["watched"].as_bool().unwrap());
+    // Within the budget the default human watches every episode.
+    assert!(recent.human_steps < budget);
+    assert!(
+        lines.iter().all(|l| l["watched"].as_bool().unwrap()),
+        "{lines:?}"
+    );
 }
 
 /// Every file under `dir` with its bytes.

@@ -216,8 +216,19 @@ fn group_norm(path: nn::Path, channels: i64, max_groups: i64) -> nn::GroupNorm {
     )
 }
 
+/// Every `stride`-th row and column of `x [B, C, H, W]`, from the first:
+/// the pixels a 1x1 convolution of that stride reads.
+fn subsample(x: &Tensor, stride: i64) -> Tensor {
+    if stride == 1 {
+        return x.shallow_clone();
+    }
+    let size = x.size();
+    x.slice(2, 0, size[2], stride).slice(3, 0, size[3], stride)
+}
+
 #[derive(Debug)]
 struct BasicBlock {
+    stride: i64,
     conv1: nn::Conv2D,
     norm1: nn::GroupNorm,
     conv2: nn::Conv2D,
@@ -227,13 +238,17 @@ struct BasicBlock {
 
 impl BasicBlock {
     fn new(path: &nn::Path, c_in: i64, c_out: i64, stride: i64, max_groups: i64) -> Self {
+        // The 1x1 projection runs at stride 1 on the input subsampled by
+        // `stride` (the same numbers as a strided 1x1 convolution, whose
+        // backward is ~2x slower in oneDNN at these sizes).
         let proj = (stride != 1 || c_in != c_out).then(|| {
             (
-                conv(path / "proj", c_in, c_out, 1, stride),
+                conv(path / "proj", c_in, c_out, 1, 1),
                 group_norm(path / "proj_norm", c_out, max_groups),
             )
         });
         Self {
+            stride,
             conv1: conv(path / "conv1", c_in, c_out, 3, stride),
             norm1: group_norm(path / "norm1", c_out, max_groups),
             conv2: conv(path / "conv2", c_out, c_out, 3, 1),
@@ -246,7 +261,7 @@ impl BasicBlock {
         let h = self.norm1.forward(&self.conv1.forward(x)).relu();
         let h = self.norm2.forward(&self.conv2.forward(&h));
         let skip = match &self.proj {
-            Some((conv, norm)) => norm.forward(&conv.forward(x)),
+            Some((conv, norm)) => norm.forward(&conv.forward(&subsample(x, self.stride))),
             None => x.shallow_clone(),
         };
         (h + skip).relu()
@@ -511,5 +526,38 @@ impl ObsEncoder {
                 .tanh(),
         );
         Ok(Tensor::cat(&parts, 1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use tch::{Device, Kind, Tensor};
+
+    use super::subsample;
+
+    /// The projection's subsample-then-1x1 equals a strided 1x1 convolution,
+    /// values and gradients, on even and odd sides.
+    #[test]
+    fn a_subsampled_1x1_convolution_is_the_strided_one() {
+        tch::manual_seed(3);
+        for (h, w) in [(32, 32), (33, 17), (1, 5)] {
+            let opts = (Kind::Float, Device::Cpu);
+            let x = Tensor::randn([2, 4, h, w], opts).set_requires_grad(true);
+            let weight = Tensor::randn([6, 4, 1, 1], opts).set_requires_grad(true);
+            let strided = x.conv2d(&weight, None::<Tensor>, [2, 2], [0, 0], [1, 1], 1);
+            let ours = subsample(&x, 2).conv2d(&weight, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+            assert_eq!(strided.size(), ours.size(), "{h}x{w}");
+            assert_eq!(f64::try_from((&strided - &ours).abs().max()).unwrap(), 0.0);
+            let grads = |y: &Tensor| {
+                let g =
+                    Tensor::run_backward(&[(y * y).sum(Kind::Float)], &[&x, &weight], false, false);
+                (g[0].copy(), g[1].copy())
+            };
+            let (a, b) = (grads(&strided), grads(&ours));
+            assert!(f64::try_from((&a.0 - &b.0).abs().max()).unwrap() < 1e-5);
+            assert!(f64::try_from((&a.1 - &b.1).abs().max()).unwrap() < 1e-4);
+        }
+        let x = Tensor::ones([1, 1, 3, 3], (Kind::Float, Device::Cpu));
+        assert_eq!(subsample(&x, 1).size(), [1, 1, 3, 3]);
     }
 }

@@ -3,11 +3,15 @@
 //!
 //! Two behaviours (`human.mode`):
 //! - `adaptive` (the default), as a person watching a robot does: it
-//!   watches an episode with the probability that the policy failed
+//!   watches every episode (`watch = "always"`) and takes over when
+//!   progress stalls for `patience` ticks (a missed grasp, a wrong
+//!   heading), so it steps in as often as the policy goes wrong and less as
+//!   it improves; it stops once `budget_steps` human steps are spent. With
+//!   `watch = "recent-failures"` (the behaviour before 2026-12-15) it
+//!   watches an episode only with the probability that the policy failed
 //!   recently (the share of the last `window` online episodes that failed
-//!   or needed a person), takes over when progress stalls for `patience`
-//!   ticks (a missed grasp, a wrong heading); it stops once `budget_steps`
-//!   human steps are spent.
+//!   or needed a person), and so misses most of a good policy's rare
+//!   failures.
 //! - `fading`, the earlier behaviour, for comparison: the watch
 //!   probability fades linearly to zero over `fade_steps` online steps.
 //!
@@ -37,12 +41,26 @@ pub enum HandBack {
     Lifted,
 }
 
+/// Which episodes the `adaptive` human watches (it can step in only on
+/// those).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Watch {
+    /// Every episode, while the budget lasts: the human steps in on every
+    /// stall it sees.
+    #[default]
+    Always,
+    /// An episode with the probability that the policy failed recently (the
+    /// share of the last `window` online episodes).
+    RecentFailures,
+}
+
 /// How the simulated human decides when to watch and when to hand back.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum HumanMode {
-    /// Watches as often as the policy recently failed, within a budget of
-    /// human steps; hands back once the grasp is secure.
+    /// Watches as `watch` says, within a budget of human steps, and takes
+    /// over when progress stalls.
     #[default]
     Adaptive,
     /// Watches with a probability that fades on a fixed schedule; hands
@@ -56,6 +74,8 @@ pub struct HumanConfig {
     /// Off: the policy always acts.
     pub enabled: bool,
     pub mode: HumanMode,
+    /// `adaptive`: which episodes the human watches.
+    pub watch: Watch,
     /// Ticks without progress after which the human takes over.
     pub patience: u32,
     /// A takeover lasts at least this many ticks.
@@ -63,10 +83,11 @@ pub struct HumanConfig {
     /// Takeovers allowed per episode.
     pub max_takeovers: u32,
     /// Probability that the human watches an episode before any online
-    /// episode is in (`adaptive`), or at the start of training (`fading`).
+    /// episode is in (`adaptive` with `watch = "recent-failures"`), or at
+    /// the start of training (`fading`).
     pub initial_budget: f32,
-    /// `adaptive`: recent online episodes whose failures set the watch
-    /// probability.
+    /// `adaptive` with `watch = "recent-failures"`: recent online episodes
+    /// whose failures set the watch probability.
     pub window: u32,
     /// `adaptive`: human steps allowed over the whole run.
     pub budget_steps: u64,
@@ -87,6 +108,7 @@ impl Default for HumanConfig {
         Self {
             enabled: true,
             mode: HumanMode::Adaptive,
+            watch: Watch::Always,
             patience: 15,
             min_takeover: 6,
             max_takeovers: 2,
@@ -157,8 +179,11 @@ impl HumanConfig {
         match self.mode {
             HumanMode::Fading => self.budget(ctx.online_steps),
             HumanMode::Adaptive if ctx.human_steps >= self.budget_steps => 0.0,
-            HumanMode::Adaptive if ctx.recent_episodes == 0 => self.initial_budget,
-            HumanMode::Adaptive => ctx.recent_failures as f32 / ctx.recent_episodes as f32,
+            HumanMode::Adaptive => match self.watch {
+                Watch::Always => 1.0,
+                Watch::RecentFailures if ctx.recent_episodes == 0 => self.initial_budget,
+                Watch::RecentFailures => ctx.recent_failures as f32 / ctx.recent_episodes as f32,
+            },
         }
     }
 }
@@ -405,8 +430,31 @@ mod tests {
     }
 
     #[test]
-    fn adaptive_watches_as_often_as_the_policy_failed_within_the_budget() {
-        let hc = HumanConfig::default();
+    fn adaptive_watches_always_or_as_often_as_the_policy_failed_within_the_budget() {
+        let always = HumanConfig::default();
+        assert_eq!(always.watch, Watch::Always);
+        let ctx = |episodes, failures, human_steps| HumanContext {
+            online_steps: 5_000,
+            recent_episodes: episodes,
+            recent_failures: failures,
+            human_steps,
+        };
+        // The default watches whatever the policy's record, until the
+        // budget is spent.
+        assert_eq!(always.watch_probability(&ctx(10, 0, 0)), 1.0);
+        assert_eq!(always.watch_probability(&ctx(0, 0, 0)), 1.0);
+        assert_eq!(
+            always.watch_probability(&ctx(10, 0, always.budget_steps - 1)),
+            1.0
+        );
+        assert_eq!(
+            always.watch_probability(&ctx(10, 10, always.budget_steps)),
+            0.0
+        );
+        let hc = HumanConfig {
+            watch: Watch::RecentFailures,
+            ..HumanConfig::default()
+        };
         let ctx = |episodes, failures, human_steps| HumanContext {
             online_steps: 5_000,
             recent_episodes: episodes,
@@ -447,7 +495,11 @@ mod tests {
     fn an_unwatched_episode_is_never_taken_over() {
         let mut env = CubePick::new(cfg()).unwrap();
         env.reset(2).unwrap();
-        let mut human = SimulatedHuman::new(HumanConfig::default(), 1).unwrap();
+        let hc = HumanConfig {
+            watch: Watch::RecentFailures,
+            ..HumanConfig::default()
+        };
+        let mut human = SimulatedHuman::new(hc, 1).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let ctx = HumanContext {
             online_steps: 100,

@@ -12,7 +12,7 @@ pub mod render;
 pub use config::{ConfigError, CubePickConfig};
 pub use cube_pick::{is_success, CubePick, CubePickState, SuccessInputs};
 pub use expert::{expert_episode, Phase, ScriptedExpert};
-pub use intervention::{HandBack, HumanConfig, HumanContext, HumanMode, SimulatedHuman};
+pub use intervention::{HandBack, HumanConfig, HumanContext, HumanMode, SimulatedHuman, Watch};
 
 /// Names of the built-in tasks, for the CLI.
 pub const TASKS: &[&str] = &["cube-pick"];

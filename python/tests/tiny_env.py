@@ -16,6 +16,9 @@ Dynamics: `progress` counts consecutive steps whose action is positive in
 info also carries the last action as received (`action0`, `action1`), a
   string and an array (which the bridge drops: not scalars).
 
+`made_log`, a path: each instance appends its process id there when made
+  (the learner's tests count how many bridge children a run opened).
+
 Failure modes for the tests, all kwargs: `crash_at_step` calls os._exit
   (`crash_code`, default 3) on that step; `hang_at_step` sleeps
   `hang_seconds`; `raise_at_step` raises ValueError.
@@ -46,7 +49,10 @@ class TinyEnv(gym.Env):
     metadata = {"render_modes": [], "render_fps": 20}
 
     def __init__(self, side=16, success_after=3, crash_at_step=None, crash_code=3, hang_at_step=None,
-                 hang_seconds=60.0, raise_at_step=None):
+                 hang_seconds=60.0, raise_at_step=None, made_log=None):
+        if made_log is not None:
+            with open(made_log, "a") as f:
+                f.write(f"{os.getpid()}\n")
         self.observation_space = spaces.Dict(
             {
                 "pixels": spaces.Dict({"top": spaces.Box(0, 255, (side, side, 3), dtype=np.uint8)}),

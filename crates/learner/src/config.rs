@@ -278,12 +278,11 @@ mod tests {
         let mut back = lifted.clone();
         back.human.hand_back = default.human.hand_back;
         assert_eq!(back, default);
-        let watch = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/watch-recent-failures.toml"
-        ))
-        .unwrap();
-        assert_eq!(watch.human.watch, expo_sim::Watch::RecentFailures);
-        assert_eq!(default.human.watch, expo_sim::Watch::Always);
+        let watch =
+            TrainConfig::from_toml(include_str!("../../../configs/ablations/watch-always.toml"))
+                .unwrap();
+        assert_eq!(watch.human.watch, expo_sim::Watch::Always);
+        assert_eq!(default.human.watch, expo_sim::Watch::RecentFailures);
         let mut back = watch.clone();
         back.human.watch = default.human.watch;
         assert_eq!(back, default);
@@ -295,6 +294,33 @@ mod tests {
         back.online.schedule = default.online.schedule.clone();
         back.online.updates_after_episodes = default.online.updates_after_episodes;
         assert_eq!(back, default);
+    }
+
+    #[test]
+    fn the_real_robot_presets_parse_validate_and_bring_their_own_demonstrations() {
+        for (name, text, env_id) in [
+            (
+                "robot-franka",
+                include_str!("../../../configs/robot-franka.toml"),
+                "expo_robots/Franka-v0",
+            ),
+            (
+                "robot-so101-lerobot",
+                include_str!("../../../configs/robot-so101-lerobot.toml"),
+                "expo_robots/LeRobot-v0",
+            ),
+        ] {
+            let cfg = TrainConfig::from_toml(text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            cfg.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            let gym = cfg.gym.as_ref().expect("a [gym] task");
+            assert_eq!(gym.bridge.env_id, env_id);
+            assert!(gym.demo.is_none(), "{name}: no scripted demonstrator");
+            assert!(
+                cfg.demos.lerobot.is_some(),
+                "{name}: demos from a LeRobotDataset"
+            );
+            assert_eq!(cfg.agent, TrainConfig::default().agent, "{name}");
+        }
     }
 
     #[test]

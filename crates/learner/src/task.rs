@@ -3,6 +3,8 @@
 //! actions normalised to [-1, 1] for the policy and a scripted pick for the
 //! demonstrations.
 
+use std::sync::{Arc, Mutex, MutexGuard};
+
 use expo_core::{
     Action, ActionSpec, Env, EnvError, Episode, EpisodeMeta, Observation, ObservationSpec, Source,
     StepRecord, Transition,
@@ -25,8 +27,10 @@ pub type BoxEnv = Box<dyn Env + Send>;
 pub struct GymTask {
     /// The bridge (crates/gym; docs/gym-bridge.md).
     pub bridge: GymConfig,
-    /// Records the demonstrations.
-    pub demo: ScriptedPick,
+    /// Records the demonstrations; absent on a real robot, whose
+    /// demonstrations come from a LeRobotDataset (`demos.lerobot`).
+    #[serde(default)]
+    pub demo: Option<ScriptedPick>,
 }
 
 /// Reach a known object position with the gripper open, close, lift: a
@@ -187,6 +191,68 @@ impl Env for Normalized {
     fn sim(&self) -> Option<&dyn std::any::Any> {
         self.env.sim()
     }
+}
+
+/// One gymnasium env behind several handles: the trainer's evaluations,
+/// the demonstrator and the in-process actor use it in turn, never at once
+/// (evaluations and demonstrations run between episodes). A robot that
+/// takes one connection at a time (a Franka's FCI, a LeRobot arm's serial
+/// bus) is so opened once per run, and a simulated one costs one child
+/// process, not three.
+#[derive(Clone)]
+pub struct SharedEnv {
+    inner: Arc<Mutex<Normalized>>,
+    observation: ObservationSpec,
+    action: ActionSpec,
+    control_hz: f32,
+}
+
+impl SharedEnv {
+    pub fn new(env: Normalized) -> Self {
+        Self {
+            observation: env.observation_spec().clone(),
+            action: env.action_spec().clone(),
+            control_hz: env.control_hz(),
+            inner: Arc::new(Mutex::new(env)),
+        }
+    }
+
+    /// The env itself, for one use at a time.
+    pub fn lock(&self) -> MutexGuard<'_, Normalized> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Handles to the same env (for tests: 1 + the clones alive).
+    pub fn handles(&self) -> usize {
+        Arc::strong_count(&self.inner)
+    }
+}
+
+impl Env for SharedEnv {
+    fn observation_spec(&self) -> &ObservationSpec {
+        &self.observation
+    }
+    fn action_spec(&self) -> &ActionSpec {
+        &self.action
+    }
+    fn control_hz(&self) -> f32 {
+        self.control_hz
+    }
+    fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
+        self.lock().reset(seed)
+    }
+    fn step(&mut self, action: &Action) -> Result<Transition, EnvError> {
+        self.lock().step(action)
+    }
+}
+
+/// A gymnasium task's env, opened once for the whole run (see
+/// [`SharedEnv`]); `None` for the built-in sim.
+pub fn shared_gym_env(cfg: &TrainConfig) -> Result<Option<SharedEnv>, LearnerError> {
+    let Some(g) = &cfg.gym else { return Ok(None) };
+    let env =
+        GymEnv::spawn(&g.bridge).map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?;
+    Ok(Some(SharedEnv::new(Normalized::new(Box::new(env)))))
 }
 
 /// The run's env: cube-pick, or the bridged gymnasium env (normalised).

@@ -362,14 +362,21 @@ fn gym_fixture() -> Option<expo_gym::GymConfig> {
 
 #[test]
 fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
-    let Some(bridge) = gym_fixture() else { return };
+    let Some(mut bridge) = gym_fixture() else {
+        return;
+    };
     let _torch = torch_lock();
+    let made = tempfile::NamedTempFile::new().unwrap();
+    bridge.kwargs.insert(
+        "made_log".into(),
+        toml::Value::String(made.path().display().to_string()),
+    );
     let mut cfg = tiny();
     // The fixture succeeds after 3 steps whose actions are positive in both
     // dimensions: the scripted pick toward a far target does that.
     cfg.gym = Some(expo_learner::task::GymTask {
         bridge,
-        demo: expo_learner::task::ScriptedPick {
+        demo: Some(expo_learner::task::ScriptedPick {
             target: [50.0, 50.0, 0.0],
             tcp: [0, 1, 2],
             step_m: 0.1,
@@ -378,7 +385,7 @@ fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
             close_ticks: 6,
             reach_tol: 0.01,
             noise: 0.0,
-        },
+        }),
     });
     cfg.actor.device.kind = expo_learner::actor::DeviceKind::None;
     cfg.online.steps = 40;
@@ -409,11 +416,31 @@ fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
     let online = buffer.num_episodes(expo_replay::SampleFrom::Online);
     assert!(online >= 1);
     assert_eq!(metric_lines(dir.path()).len(), online);
+    // Demonstrations, evaluations and episodes all ran on one env: one
+    // bridge child (a robot takes one connection).
+    let children = std::fs::read_to_string(made.path()).unwrap();
+    assert_eq!(children.lines().count(), 1, "{children}");
     // The config, with its [gym] section, reads back for --resume.
     drop(buffer);
     drop(t);
     let again = Trainer::open(TrainConfig::default(), dir.path(), true, false).unwrap();
     assert_eq!(again.config().gym, cfg.gym);
+    drop(again);
+    // A task without a demonstrator (a real robot) needs a LeRobotDataset,
+    // and says so.
+    let mut no_demo = cfg.clone();
+    if let Some(g) = no_demo.gym.as_mut() {
+        g.demo = None;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let err = match Trainer::open(no_demo, dir.path(), false, false) {
+        Err(e) => e.to_string(),
+        Ok(mut t) => t
+            .run(Limits::default())
+            .expect_err("trained without demonstrations")
+            .to_string(),
+    };
+    assert!(err.contains("demos.lerobot"), "{err}");
 }
 
 #[test]
@@ -452,7 +479,7 @@ fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
     let _torch = torch_lock();
     let mut cfg = tiny();
     cfg.human.window = 4;
-    assert_eq!(cfg.human.watch, expo_sim::Watch::Always);
+    cfg.human.watch = expo_sim::Watch::Always;
     let budget = cfg.human.budget_steps;
     let dir = tempfile::tempdir().unwrap();
     let mut t = Trainer::open(cfg, dir.path(), false, false).unwrap();
@@ -472,7 +499,7 @@ fn the_simulated_human_follows_the_replays_recent_failures_and_human_steps() {
         .map(|l| l["intervention_rate"].as_f64().unwrap() * l["length"].as_f64().unwrap())
         .sum();
     assert_eq!(recent.human_steps, human.round() as u64);
-    // Within the budget the default human watches every episode.
+    // Within the budget, `watch = "always"` watches every episode.
     assert!(recent.human_steps < budget);
     assert!(
         lines.iter().all(|l| l["watched"].as_bool().unwrap()),

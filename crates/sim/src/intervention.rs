@@ -3,15 +3,13 @@
 //!
 //! Two behaviours (`human.mode`):
 //! - `adaptive` (the default), as a person watching a robot does: it
-//!   watches every episode (`watch = "always"`) and takes over when
+//!   watches an episode with the probability that the policy failed
+//!   recently (`watch = "recent-failures"`: the share of the last `window`
+//!   online episodes that failed or needed a person), takes over when
 //!   progress stalls for `patience` ticks (a missed grasp, a wrong
-//!   heading), so it steps in as often as the policy goes wrong and less as
-//!   it improves; it stops once `budget_steps` human steps are spent. With
-//!   `watch = "recent-failures"` (the behaviour before 2026-12-15) it
-//!   watches an episode only with the probability that the policy failed
-//!   recently (the share of the last `window` online episodes that failed
-//!   or needed a person), and so misses most of a good policy's rare
-//!   failures.
+//!   heading); it stops once `budget_steps` human steps are spent. With
+//!   `watch = "always"` it watches every episode, so it also sees a good
+//!   policy's rare failures (measured: no better, docs/results.md).
 //! - `fading`, the earlier behaviour, for comparison: the watch
 //!   probability fades linearly to zero over `fade_steps` online steps.
 //!
@@ -46,13 +44,13 @@ pub enum HandBack {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Watch {
-    /// Every episode, while the budget lasts: the human steps in on every
-    /// stall it sees.
-    #[default]
-    Always,
     /// An episode with the probability that the policy failed recently (the
     /// share of the last `window` online episodes).
+    #[default]
     RecentFailures,
+    /// Every episode, while the budget lasts: the human steps in on every
+    /// stall it sees.
+    Always,
 }
 
 /// How the simulated human decides when to watch and when to hand back.
@@ -108,7 +106,7 @@ impl Default for HumanConfig {
         Self {
             enabled: true,
             mode: HumanMode::Adaptive,
-            watch: Watch::Always,
+            watch: Watch::RecentFailures,
             patience: 15,
             min_takeover: 6,
             max_takeovers: 2,
@@ -431,16 +429,18 @@ mod tests {
 
     #[test]
     fn adaptive_watches_always_or_as_often_as_the_policy_failed_within_the_budget() {
-        let always = HumanConfig::default();
-        assert_eq!(always.watch, Watch::Always);
+        let always = HumanConfig {
+            watch: Watch::Always,
+            ..HumanConfig::default()
+        };
         let ctx = |episodes, failures, human_steps| HumanContext {
             online_steps: 5_000,
             recent_episodes: episodes,
             recent_failures: failures,
             human_steps,
         };
-        // The default watches whatever the policy's record, until the
-        // budget is spent.
+        // `always` watches whatever the policy's record, until the budget
+        // is spent.
         assert_eq!(always.watch_probability(&ctx(10, 0, 0)), 1.0);
         assert_eq!(always.watch_probability(&ctx(0, 0, 0)), 1.0);
         assert_eq!(
@@ -451,10 +451,8 @@ mod tests {
             always.watch_probability(&ctx(10, 10, always.budget_steps)),
             0.0
         );
-        let hc = HumanConfig {
-            watch: Watch::RecentFailures,
-            ..HumanConfig::default()
-        };
+        let hc = HumanConfig::default();
+        assert_eq!(hc.watch, Watch::RecentFailures);
         let ctx = |episodes, failures, human_steps| HumanContext {
             online_steps: 5_000,
             recent_episodes: episodes,
@@ -495,11 +493,7 @@ mod tests {
     fn an_unwatched_episode_is_never_taken_over() {
         let mut env = CubePick::new(cfg()).unwrap();
         env.reset(2).unwrap();
-        let hc = HumanConfig {
-            watch: Watch::RecentFailures,
-            ..HumanConfig::default()
-        };
-        let mut human = SimulatedHuman::new(hc, 1).unwrap();
+        let mut human = SimulatedHuman::new(HumanConfig::default(), 1).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let ctx = HumanContext {
             online_steps: 100,

@@ -28,7 +28,7 @@ use expo_replay::{
 };
 use expo_sim::{expert_episode, CubePick, ScriptedExpert};
 
-use crate::task::{make_env, task_name, BoxEnv, Normalized};
+use crate::task::{make_env, task_name, BoxEnv, SharedEnv};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -145,6 +145,8 @@ pub struct Trainer<A: Agent = ExpoFt> {
     /// as its link).
     actor: Option<Actor<BoxEnv>>,
     eval_env: BoxEnv,
+    /// A gymnasium task's one env, which `eval_env` is a handle to too.
+    shared_env: Option<SharedEnv>,
     /// The task's name (episode metadata, the replay's header).
     task: String,
     /// Locked by the update thread for one round at a time under the
@@ -363,7 +365,10 @@ impl<A: Agent> Trainer<A> {
         let mut actor = match self.actor.take() {
             Some(a) => a,
             None => {
-                let env = make_env(&self.cfg)?;
+                let env: BoxEnv = match &self.shared_env {
+                    Some(s) => Box::new(s.clone()),
+                    None => make_env(&self.cfg)?,
+                };
                 let device = build_device(&self.cfg.actor.device, &self.cfg.human, self.cfg.seed)?;
                 Actor::new(env, &self.cfg.actor, device, self.cfg.seed)?
             }

@@ -80,7 +80,14 @@ impl<A: Agent> Trainer<A> {
             what: format!("write {}/config.toml", out.display()),
             source: e,
         })?;
-        let eval_env = make_env(&cfg)?;
+        // A gymnasium task's env is opened once and shared by evaluations,
+        // the demonstrator and the in-process actor (a robot takes one
+        // connection); the built-in sim gets one per use.
+        let shared_env = crate::task::shared_gym_env(&cfg)?;
+        let eval_env: BoxEnv = match &shared_env {
+            Some(s) => Box::new(s.clone()),
+            None => make_env(&cfg)?,
+        };
         let task = task_name(&cfg);
         let layout = Layout::new(eval_env.observation_spec(), eval_env.action_spec());
         let mut agent = make(&cfg, layout)?;
@@ -122,6 +129,7 @@ impl<A: Agent> Trainer<A> {
             out: out.to_path_buf(),
             actor: None,
             eval_env,
+            shared_env,
             task,
             agent: Arc::new(Mutex::new(agent)),
             buffer: Arc::new(RwLock::new(buffer)),

@@ -6,7 +6,7 @@ use super::*;
 /// Where demonstrations are recorded.
 enum DemoEnv {
     Sim(Box<CubePick>),
-    Gym(Normalized),
+    Gym(SharedEnv),
 }
 
 /// A gym demonstration that has not ended by then is cut off.
@@ -24,10 +24,10 @@ impl<A: Agent> Trainer<A> {
         // whichever instance records them).
         let mut demo_env = match &self.cfg.gym {
             None => DemoEnv::Sim(Box::new(CubePick::new(self.cfg.task.clone())?)),
-            Some(g) => DemoEnv::Gym(Normalized::new(Box::new(
-                expo_gym::GymEnv::spawn(&g.bridge)
-                    .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
-            ))),
+            Some(_) => match &self.shared_env {
+                Some(s) => DemoEnv::Gym(s.clone()),
+                None => return Err(LearnerError::Config("a gym task without its env".into())),
+            },
         };
         while self.buffer().num_episodes(SampleFrom::Demonstrations) < want {
             if attempt > 20 * want as u64 {
@@ -52,9 +52,20 @@ impl<A: Agent> Trainer<A> {
             };
             let noise_seed = mix(self.cfg.seed, STREAM_EXPERT, attempt);
             let episode = match (&mut demo_env, &self.cfg.gym) {
-                (DemoEnv::Gym(env), Some(g)) => {
-                    g.demo.episode(env, meta, noise_seed, GYM_DEMO_MAX_STEPS)?
-                }
+                (DemoEnv::Gym(env), Some(g)) => match &g.demo {
+                    Some(demo) => {
+                        demo.episode(&mut env.lock(), meta, noise_seed, GYM_DEMO_MAX_STEPS)?
+                    }
+                    None => {
+                        return Err(LearnerError::Config(
+                            "this gymnasium task has no [gym.demo] demonstrator: give \
+                             demonstrations as a LeRobotDataset (demos.lerobot, or \
+                             `--demos lerobot:DIR`), e.g. recorded with LeRobot's \
+                             gym_manipulator (docs/real-robots.md)"
+                                .into(),
+                        ))
+                    }
+                },
                 (DemoEnv::Sim(env), _) => expert_episode(env, &mut expert, meta)?,
                 (DemoEnv::Gym(_), None) => {
                     return Err(LearnerError::Config("a gym demo env without [gym]".into()))
@@ -89,15 +100,11 @@ impl<A: Agent> Trainer<A> {
             None => expo_lerobot::Mapping::default(),
         };
         let obs_spec = self.eval_env.observation_spec().clone();
-        let (raw_spec, normalize) = match &self.cfg.gym {
+        // A gymnasium task's actions are stored in the policy's [-1, 1]:
+        // mapped from the env's own bounds (the run's one env tells them).
+        let (raw_spec, normalize) = match &self.shared_env {
             None => (self.eval_env.action_spec().clone(), None),
-            Some(g) => {
-                let env = Normalized::new(Box::new(
-                    expo_gym::GymEnv::spawn(&g.bridge)
-                        .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?,
-                ));
-                (env.raw_action_spec().clone(), Some(env))
-            }
+            Some(s) => (s.lock().raw_action_spec().clone(), Some(s.clone())),
         };
         let imported = expo_lerobot::read(dir, &mapping, Some((&obs_spec, &raw_spec)), &self.task)
             .map_err(err)?;
@@ -111,7 +118,8 @@ impl<A: Agent> Trainer<A> {
         for mut episode in imported.episodes {
             episode.meta.id = self.buffer().next_episode_id();
             episode.meta.kind = EpisodeKind::Demonstration;
-            if let Some(env) = &normalize {
+            if let Some(shared) = &normalize {
+                let env = shared.lock();
                 for step in &mut episode.steps {
                     step.action = Action::new(env.to_unit(step.action.as_slice()));
                 }

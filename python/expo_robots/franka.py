@@ -17,6 +17,7 @@ person can put the object back; the seed cannot randomise the world.
 """
 
 import math
+import sys
 import time
 
 import gymnasium as gym
@@ -79,6 +80,7 @@ class FrankaEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
         self._closed_gripper = False
         self._grasped = False
+        self._grasp = None
         self._ticks = 0
         self._deadline = None
 
@@ -101,7 +103,10 @@ class FrankaEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         f = self._franky
-        self.robot.join_motion()
+        try:
+            self.robot.join_motion()
+        except Exception as e:  # the last motion ended in a reflex or an error
+            print(f"franka: the last motion ended with {e!r}; recovering", file=sys.stderr)
         self.robot.recover_from_errors()
         self.robot.move(f.JointMotion(self.reset_joints), relative_dynamics_factor=self.reset_dynamics)
         self.gripper.move(self.gripper_open_width, self.gripper_speed)
@@ -125,7 +130,14 @@ class FrankaEnv(gym.Env):
         # commands; the next tick's command preempts it.
         hold = f.Duration(int(1500 * self.dt))
         motion = f.CartesianVelocityMotion(f.Twist(v.tolist(), [0.0, 0.0, w]), duration=hold)
-        self.robot.move(motion, asynchronous=True)
+        try:
+            self.robot.move(motion, asynchronous=True)
+        except Exception as e:
+            # A reflex (contact, a limit) stopped the arm: the episode ends
+            # here, cut short, and the next reset recovers.
+            print(f"franka: motion refused ({e!r}); the episode is cut short", file=sys.stderr)
+            info = {"is_success": False, "safety_clamps": self.box.clamps, "robot_error": str(e)}
+            return self._observe(), 0.0, False, True, info
         if a[4] > 0.5 and not self._closed_gripper:
             self._closed_gripper = True
             self._grasp = self.gripper.grasp_async(0.0, self.gripper_speed, self.gripper_force, epsilon_outer=1.0)
@@ -133,7 +145,7 @@ class FrankaEnv(gym.Env):
             self._closed_gripper = False
             self._grasped = False
             self.gripper.move_async(self.gripper_open_width, self.gripper_speed)
-        if self._closed_gripper and getattr(self, "_grasp", None) is not None and self._grasp.wait(0):
+        if self._closed_gripper and self._grasp is not None and self._grasp.wait(0):
             self._grasped = bool(self._grasp.get())
             self._grasp = None
         # Hold the control rate.

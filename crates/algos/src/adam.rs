@@ -157,12 +157,24 @@ mod tests {
 
     #[test]
     fn matches_libtorch_adam_over_several_steps() {
+        // Fixed numbers, not torch's global generator: other tests draw
+        // from it on other threads.
+        let fixed = |n: i64, shape: &[i64], phase: f64| {
+            (Tensor::arange(n, (Kind::Float, Device::Cpu)) * 0.37 + phase)
+                .sin()
+                .view(shape)
+        };
         let run = |ours: bool| -> Vec<f32> {
-            tch::manual_seed(3);
             let vs = VarStore::new(Device::Cpu);
-            let lin = nn::linear(vs.root() / "l", 4, 2, Default::default());
-            let x = Tensor::randn([8, 4], (Kind::Float, Device::Cpu));
-            let y = Tensor::randn([8, 2], (Kind::Float, Device::Cpu));
+            let mut lin = nn::linear(vs.root() / "l", 4, 2, Default::default());
+            tch::no_grad(|| {
+                lin.ws.copy_(&fixed(8, &[2, 4], 0.1));
+                if let Some(bs) = lin.bs.as_mut() {
+                    bs.copy_(&fixed(2, &[2], 0.7));
+                }
+            });
+            let x = fixed(32, &[8, 4], 0.3);
+            let y = fixed(16, &[8, 2], 1.1);
             let loss = |l: &nn::Linear| (x.apply(l) - &y).square().mean(Kind::Float);
             if ours {
                 let mut opt = Adam::new(&vs, 1e-2);

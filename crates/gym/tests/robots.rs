@@ -50,7 +50,9 @@ fn robot(env_id: &str, extra: &str) -> Option<GymConfig> {
     Some(cfg)
 }
 
-fn franka(workspace_high_x: f32) -> Option<GymConfig> {
+/// The Franka env on the stand-ins at 50 Hz, with `limits` (kwargs TOML:
+/// `max_speed`, `workspace_low`, `workspace_high`).
+fn franka(limits: &str) -> Option<GymConfig> {
     robot(
         "expo_robots/Franka-v0",
         &format!(
@@ -61,9 +63,8 @@ fn franka(workspace_high_x: f32) -> Option<GymConfig> {
             image_size = 32
             control_hz = 50
             reset_wait_s = 0.0
-            max_speed = 0.1
-            workspace_high = [{workspace_high_x}, 0.25, 0.4]
             cameras = {{ front = {{ kind = "opencv", device = 0 }}, wrist = {{ device = 1 }} }}
+            {limits}
             "#
         ),
     )
@@ -71,7 +72,9 @@ fn franka(workspace_high_x: f32) -> Option<GymConfig> {
 
 #[test]
 fn the_franka_env_moves_at_the_control_rate_within_its_box_and_speed() {
-    let Some(cfg) = franka(0.55) else { return };
+    let Some(cfg) = franka("max_speed = 0.1\nworkspace_high = [0.55, 0.25, 0.4]") else {
+        return;
+    };
     let mut env = GymEnv::spawn(&cfg).unwrap();
     let spec = env.observation_spec().clone();
     let names: Vec<_> = spec.cameras.iter().map(|c| c.name.as_str()).collect();
@@ -130,11 +133,39 @@ fn the_franka_env_moves_at_the_control_rate_within_its_box_and_speed() {
 
 #[test]
 fn a_franka_box_that_is_not_a_box_is_refused_at_make() {
-    let Some(cfg) = franka(0.2) else { return };
+    let Some(cfg) = franka("workspace_high = [0.2, 0.25, 0.4]") else {
+        return;
+    };
     let err = GymEnv::spawn(&cfg)
         .err()
         .expect("a box with low x above high x");
     assert!(err.to_string().contains("must be below high"), "{err}");
+}
+
+#[test]
+fn a_franka_reflex_cuts_the_episode_short_and_the_reset_recovers() {
+    // A box that reaches below the table: the stand-in's arm touches it.
+    let Some(cfg) = franka("max_speed = 1.0\nworkspace_low = [0.3, -0.25, -0.2]") else {
+        return;
+    };
+    let mut env = GymEnv::spawn(&cfg).unwrap();
+    env.reset(0).unwrap();
+    let down = Action::new(vec![0.0, 0.0, -1.0, 0.0, 0.0]);
+    let mut ticks = 0;
+    let tr = loop {
+        let tr = env.step(&down).unwrap();
+        ticks += 1;
+        if tr.truncated || ticks == 30 {
+            break tr;
+        }
+    };
+    // 2 cm a tick from 20 cm up: refused on the tick that would pass z = 0.
+    assert!(tr.truncated && !tr.terminated, "{ticks} ticks");
+    assert_eq!(ticks, 10);
+    let why = env.last_info()["robot_error"].as_str().unwrap().to_string();
+    assert!(why.contains("reflex"), "{why}");
+    assert!(env.step(&down).is_err(), "stepped past the episode's end");
+    assert_eq!(&env.reset(1).unwrap().proprio[..3], &[0.5, 0.0, 0.2]);
 }
 
 fn lerobot() -> Option<GymConfig> {

@@ -46,6 +46,12 @@ class _CartesianState:
 
 
 HOME = (0.5, 0.0, 0.2)
+# Below this height the stand-in's arm "touches" something (a reflex).
+FLOOR = 0.005
+
+
+class ControlException(Exception):
+    pass
 
 
 class Robot:
@@ -71,6 +77,9 @@ class Robot:
             self.yaw = 0.0
             LOG.append(("joint", motion.q))
         elif isinstance(motion, CartesianVelocityMotion):
+            if self.p[2] + motion.twist.linear[2] * motion.duration.ms / 1500.0 < FLOOR:
+                # As libfranka's reflex on contact: the motion is refused.
+                raise ControlException("cartesian_reflex: the end effector touched the floor")
             tick = motion.duration.ms / 1000.0 / 1.5
             self.p = self.p + np.array(motion.twist.linear) * tick
             self.yaw += motion.twist.angular[2] * tick

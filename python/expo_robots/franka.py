@@ -3,8 +3,8 @@ env: end-effector velocity control at a fixed control rate.
 
 Action, 5 values in [-1, 1] (the layout of expo-ft's cube-pick): x, y, z
 translation velocity (times ``max_speed`` m/s, base frame), yaw rate (times
-``max_yaw_rate`` rad/s), gripper (> +0.5 closes, < -0.5 opens, between
-holds). Every command passes :class:`expo_robots.safety.SafetyBox` first.
+``max_yaw_rate`` rad/s), gripper (as cube-pick's finger speed: < -0.5
+closes, a grasp; > +0.5 opens; between holds). Every command passes :class:`expo_robots.safety.SafetyBox` first.
 
 Observation: ``pixels/<camera>`` (uint8 size x size x 3) for each camera
 and ``agent_pos`` (float32 [6]: x, y, z in m, yaw in rad, gripper width in
@@ -138,10 +138,10 @@ class FrankaEnv(gym.Env):
             print(f"franka: motion refused ({e!r}); the episode is cut short", file=sys.stderr)
             info = {"is_success": False, "safety_clamps": self.box.clamps, "robot_error": str(e)}
             return self._observe(), 0.0, False, True, info
-        if a[4] > 0.5 and not self._closed_gripper:
+        if a[4] < -0.5 and not self._closed_gripper:
             self._closed_gripper = True
             self._grasp = self.gripper.grasp_async(0.0, self.gripper_speed, self.gripper_force, epsilon_outer=1.0)
-        elif a[4] < -0.5 and self._closed_gripper:
+        elif a[4] > 0.5 and self._closed_gripper:
             self._closed_gripper = False
             self._grasped = False
             self.gripper.move_async(self.gripper_open_width, self.gripper_speed)

@@ -118,15 +118,15 @@ fn the_franka_env_moves_at_the_control_rate_within_its_box_and_speed() {
         moved <= 0.1 / 50.0 + 1e-5 && moved > 0.0019,
         "{moved} m in one tick"
     );
-    // Closing grasps: width and the grasped flag in the state.
-    env.step(&Action::new(vec![0.0, 0.0, 0.0, 0.0, 1.0]))
-        .unwrap();
-    let held = env
-        .step(&Action::new(vec![0.0, 0.0, 0.0, 0.0, 1.0]))
-        .unwrap()
-        .observation
-        .proprio;
+    // Closing (cube-pick's -1: the fingers' speed) grasps: width and the
+    // grasped flag in the state; +1 opens again.
+    let close = Action::new(vec![0.0, 0.0, 0.0, 0.0, -1.0]);
+    env.step(&close).unwrap();
+    let held = env.step(&close).unwrap().observation.proprio;
     assert_eq!((held[4], held[5]), (0.04, 1.0));
+    let open = Action::new(vec![0.0, 0.0, 0.0, 0.0, 1.0]);
+    let released = env.step(&open).unwrap().observation.proprio;
+    assert_eq!((released[4], released[5]), (0.08, 0.0));
     // A reset goes home.
     assert_eq!(&env.reset(1).unwrap().proprio[..3], &[0.5, 0.0, 0.2]);
 }

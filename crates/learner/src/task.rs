@@ -221,11 +221,6 @@ impl SharedEnv {
     pub fn lock(&self) -> MutexGuard<'_, Normalized> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
-
-    /// Handles to the same env (for tests: 1 + the clones alive).
-    pub fn handles(&self) -> usize {
-        Arc::strong_count(&self.inner)
-    }
 }
 
 impl Env for SharedEnv {

@@ -23,6 +23,14 @@
 //!   `"Task: {prompt}, State: {bins};\nAction: "` (or pi0's prompt + `"\n"`),
 //!   padded with 0 or truncated to a fixed length with a mask.
 //!
+//! - Or, from a Hugging Face `tokenizer.json` (what LeRobot's pi05 policy
+//!   tokenises with: PaliGemma's, made by transformers' `GemmaConverter`),
+//!   the same prompts through Hugging Face's own `tokenizers` crate, as
+//!   LeRobot's `AutoTokenizer` runs it: `<bos>` first, padded with `<pad>`
+//!   on the right. The one difference from the SentencePiece path is
+//!   Hugging Face's: special-token text in a prompt (`"<eos>"`) is that
+//!   token, where sentencepiece spells it out.
+//!
 //! What is refused, with an error saying so: UNIGRAM, WORD and CHAR models;
 //! any normaliser or denormaliser with a precompiled character map (only
 //! identity normalisation, the PaliGemma tokenizer's, is implemented: its
@@ -100,6 +108,8 @@ pub enum TokenizerError {
          (numpy would silently put NaN in the last bin)"
     )]
     NanState { index: usize },
+    #[error("the Hugging Face tokenizer {path}: {message}")]
+    TokenizerJson { path: String, message: String },
 }
 
 type Result<T> = std::result::Result<T, TokenizerError>;
@@ -1385,44 +1395,137 @@ pub struct Tokenized {
     pub truncated: bool,
 }
 
+/// Gemma's BOS token, which a `tokenizer.json`'s encodings start with.
+const BOS_PIECE: &str = "<bos>";
+
+/// Where the PaliGemma vocabulary comes from.
+#[derive(Debug)]
+enum Backend {
+    /// openpi's `paligemma_tokenizer.model`, encoded by [`SentencePiece`].
+    SentencePiece(Box<SentencePiece>),
+    /// LeRobot's `tokenizer.json`, encoded by Hugging Face's `tokenizers`.
+    HuggingFace {
+        tokenizer: Box<tokenizers::Tokenizer>,
+        bos: u32,
+        what: String,
+    },
+}
+
 /// The PaliGemma tokenizer with openpi's prompt formats.
 #[derive(Debug)]
 pub struct PaligemmaTokenizer {
-    sp: SentencePiece,
+    backend: Backend,
 }
 
 impl PaligemmaTokenizer {
-    /// Loads `paligemma_tokenizer.model` (or any SentencePiece BPE model).
+    /// Loads `paligemma_tokenizer.model` (or any SentencePiece BPE model),
+    /// or, for a path ending in `.json`, a Hugging Face `tokenizer.json`
+    /// (LeRobot's).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        if path.extension().is_some_and(|e| e == "json") {
+            let what = path.display().to_string();
+            let tokenizer = tokenizers::Tokenizer::from_file(path).map_err(|e| {
+                TokenizerError::TokenizerJson {
+                    path: what.clone(),
+                    message: format!("{e}; expected a Hugging Face tokenizer.json"),
+                }
+            })?;
+            return Self::from_hugging_face(tokenizer, what);
+        }
         Ok(Self {
-            sp: SentencePiece::from_file(path)?,
+            backend: Backend::SentencePiece(Box::new(SentencePiece::from_file(path)?)),
         })
     }
 
     pub fn from_bytes(data: &[u8]) -> Result<Self> {
         Ok(Self {
-            sp: SentencePiece::from_bytes(data)?,
+            backend: Backend::SentencePiece(Box::new(SentencePiece::from_bytes(data)?)),
         })
     }
 
-    /// The underlying SentencePiece model.
-    pub fn sentencepiece(&self) -> &SentencePiece {
-        &self.sp
+    fn from_hugging_face(tokenizer: tokenizers::Tokenizer, what: String) -> Result<Self> {
+        let bos =
+            tokenizer
+                .token_to_id(BOS_PIECE)
+                .ok_or_else(|| TokenizerError::TokenizerJson {
+                    path: what.clone(),
+                    message: format!("no {BOS_PIECE} token (not a Gemma/PaliGemma tokenizer)"),
+                })?;
+        Ok(Self {
+            backend: Backend::HuggingFace {
+                tokenizer: Box::new(tokenizer),
+                bos,
+                what,
+            },
+        })
+    }
+
+    /// The underlying SentencePiece model (`None` for a `tokenizer.json`).
+    pub fn sentencepiece(&self) -> Option<&SentencePiece> {
+        match &self.backend {
+            Backend::SentencePiece(sp) => Some(sp),
+            Backend::HuggingFace { .. } => None,
+        }
     }
 
     /// The number of pieces ([`PALIGEMMA_VOCAB_SIZE`] for PaliGemma's).
     pub fn vocab_size(&self) -> usize {
-        self.sp.vocab_size()
+        match &self.backend {
+            Backend::SentencePiece(sp) => sp.vocab_size(),
+            Backend::HuggingFace { tokenizer, .. } => tokenizer.get_vocab_size(true),
+        }
     }
 
-    /// See [`SentencePiece::encode`].
+    fn hf_error(what: &str, e: impl std::fmt::Display) -> TokenizerError {
+        TokenizerError::TokenizerJson {
+            path: what.to_string(),
+            message: e.to_string(),
+        }
+    }
+
+    /// See [`SentencePiece::encode`]; a `tokenizer.json` encodes without
+    /// its post-processor and puts `<bos>` first when asked.
     pub fn encode(&self, text: &str, add_bos: bool) -> Result<Vec<u32>> {
-        self.sp.encode(text, add_bos)
+        match &self.backend {
+            Backend::SentencePiece(sp) => sp.encode(text, add_bos),
+            Backend::HuggingFace {
+                tokenizer,
+                bos,
+                what,
+            } => {
+                let enc = tokenizer
+                    .encode(text, false)
+                    .map_err(|e| Self::hf_error(what, e))?;
+                let mut ids = Vec::with_capacity(enc.len() + 1);
+                if add_bos {
+                    ids.push(*bos);
+                }
+                ids.extend_from_slice(enc.get_ids());
+                Ok(ids)
+            }
+        }
     }
 
     /// See [`SentencePiece::decode`].
     pub fn decode(&self, ids: &[u32]) -> Result<String> {
-        self.sp.decode(ids)
+        match &self.backend {
+            Backend::SentencePiece(sp) => sp.decode(ids),
+            Backend::HuggingFace {
+                tokenizer, what, ..
+            } => {
+                let vocab = tokenizer.get_vocab_size(true);
+                if let Some(&id) = ids.iter().find(|&&id| id as usize >= vocab) {
+                    return Err(TokenizerError::IdOutOfRange {
+                        id,
+                        vocab_size: vocab,
+                    });
+                }
+                tokenizer
+                    .decode(ids, false)
+                    .map_err(|e| Self::hf_error(what, e))
+            }
+        }
     }
 
     /// pi0.5's prompt: `"Task: {cleaned prompt}, State: {bins};\nAction: "`
@@ -1433,15 +1536,15 @@ impl PaligemmaTokenizer {
     /// as in openpi; NaN is an error.
     pub fn tokenize_pi05(&self, prompt: &str, state: &[f32], max_len: usize) -> Result<Tokenized> {
         let text = pi05_prompt(prompt, state)?;
-        Ok(pad_or_truncate(self.sp.encode(&text, true)?, max_len))
+        Ok(pad_or_truncate(self.encode(&text, true)?, max_len))
     }
 
     /// pi0's prompt: the cleaned prompt encoded with BOS, then `"\n"`
     /// encoded on its own (the "start of answer" token), padded or truncated
     /// to `max_len`.
     pub fn tokenize_pi0(&self, prompt: &str, max_len: usize) -> Result<Tokenized> {
-        let mut ids = self.sp.encode(&clean_prompt(prompt), true)?;
-        ids.extend(self.sp.encode("\n", false)?);
+        let mut ids = self.encode(&clean_prompt(prompt), true)?;
+        ids.extend(self.encode("\n", false)?);
         Ok(pad_or_truncate(ids, max_len))
     }
 }

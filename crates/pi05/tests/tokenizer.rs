@@ -611,7 +611,7 @@ fn control_pieces_in_text_and_a_missing_bos_are_errors() {
 fn real_paligemma_tokenizer() {
     let path = std::env::var("PALIGEMMA_TOKENIZER").expect("PALIGEMMA_TOKENIZER is set");
     let tok = PaligemmaTokenizer::from_file(&path).unwrap();
-    let sp = tok.sentencepiece();
+    let sp = tok.sentencepiece().expect("a SentencePiece model");
     assert_eq!(tok.vocab_size(), expo_pi05::tokenizer::PALIGEMMA_VOCAB_SIZE);
     assert!(sp.trainer_spec().byte_fallback);
     assert!(!sp.normalizer_spec().add_dummy_prefix);
@@ -628,4 +628,91 @@ fn real_paligemma_tokenizer() {
             .unwrap(),
         "Task: pick up the fork"
     );
+}
+
+// ---------------------------------------------------------------------------
+// LeRobot's route: a Hugging Face tokenizer.json
+// ---------------------------------------------------------------------------
+
+/// `tiny_bpe.tokenizer.json` is `tiny_bpe.model` converted by transformers'
+/// `GemmaConverter` (how PaliGemma's tokenizer.json, which LeRobot's pi05
+/// loads, was made); `tokenizer_json_golden.json` holds Hugging Face's own
+/// `tokenizers` encodings and LeRobot-style padded pi0.5 prompts
+/// (`scripts/pi05_tokjson_golden.py`).
+#[test]
+fn a_tokenizer_json_encodes_as_hugging_face_and_pads_pi05_prompts_as_lerobot() {
+    let tok = PaligemmaTokenizer::from_file(data_dir().join("tiny_bpe.tokenizer.json")).unwrap();
+    assert!(tok.sentencepiece().is_none());
+    let sp = PaligemmaTokenizer::from_bytes(&model_bytes(MAIN)).unwrap();
+    assert_eq!(tok.vocab_size(), sp.vocab_size());
+    let text = std::fs::read_to_string(data_dir().join("tokenizer_json_golden.json")).unwrap();
+    let golden: Value = serde_json::from_str(&text).unwrap();
+    let texts = records(&golden, "texts");
+    assert!(texts.len() >= 40);
+    let mut unlike_sentencepiece = Vec::new();
+    for case in texts {
+        let text = string(&case["text"]);
+        assert_eq!(
+            tok.encode(text, false).unwrap(),
+            ids(&case["ids"]),
+            "{text:?}"
+        );
+        assert_eq!(
+            tok.encode(text, true).unwrap(),
+            ids(&case["ids_with_bos"]),
+            "{text:?} with <bos>"
+        );
+        if sp.encode(text, false).unwrap() != ids(&case["ids"]) {
+            unlike_sentencepiece.push(text.to_string());
+        }
+    }
+    // Only special-token text differs: Hugging Face makes "<eos>" the
+    // token, sentencepiece spells it out.
+    assert_eq!(unlike_sentencepiece, ["<bos> <eos> <pad> <unk> <s>"]);
+    let cases = records(&golden, "pi05");
+    assert!(cases.len() >= 10);
+    for case in cases {
+        let prompt = string(&case["prompt"]);
+        let state: Vec<f32> = case["state_bits"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| f32::from_bits(b.as_u64().unwrap() as u32))
+            .collect();
+        let max_len = case["max_len"].as_u64().unwrap() as usize;
+        let got = tok.tokenize_pi05(prompt, &state, max_len).unwrap();
+        let want: Vec<i64> = ids(&case["input_ids"]).into_iter().map(i64::from).collect();
+        let mask: Vec<bool> = case["attention_mask"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| m.as_u64() == Some(1))
+            .collect();
+        assert_eq!(got.tokens, want, "{prompt:?}");
+        assert_eq!(got.mask, mask, "{prompt:?}");
+        // And the same tokens as openpi's SentencePiece route.
+        assert_eq!(got, sp.tokenize_pi05(prompt, &state, max_len).unwrap());
+    }
+    // A decoded id past the vocabulary is an error, not a panic.
+    assert!(tok.decode(&[tok.vocab_size() as u32]).is_err());
+}
+
+#[test]
+fn a_file_that_is_not_a_tokenizer_json_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tokenizer.json");
+    std::fs::write(&path, "{\"not\": \"a tokenizer\"}").unwrap();
+    let err = PaligemmaTokenizer::from_file(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("tokenizer.json"), "{err}");
+    let no_bos = {
+        let json = std::fs::read_to_string(data_dir().join("tiny_bpe.tokenizer.json")).unwrap();
+        json.replace("\"<bos>\"", "\"<nobos>\"")
+    };
+    std::fs::write(&path, no_bos).unwrap();
+    let err = PaligemmaTokenizer::from_file(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no <bos> token"), "{err}");
 }

@@ -12,6 +12,15 @@ parquet files) with 2 episodes of 5 and 4 frames at 10 fps, two 16x16 cameras (e
 a 3-d state, a 2-d action, reward and done, and OUT_DIR/images.json with
 every value it wrote, so the Rust test can compare what it reads.
 
+`make-videos` writes OUT_DIR/videos-av1 and OUT_DIR/videos-h264 (cameras
+as `video` features: MP4 files that LeRobot encodes with PyAV, libsvtav1 by
+default and h264 on request) with 2 episodes of 6 and 5 frames at 10 fps,
+two 64x64 cameras with smooth, frame-dependent content, and
+OUT_DIR/videos-expect/: every frame given to the writer
+(`given/ep{E}-t{T}-{camera}.png`, lossless), every frame as LeRobot's own
+loader decodes it back (`av1/...`, `h264/...`), and `values.json` with
+state, action, reward, done and task per frame.
+
 `check` loads EXPORTED_DIR with `LeRobotDataset` and compares every frame
 with EXPECT.json (written by the Rust test): exits 0 when every state,
 action and image agrees, else names the first difference.
@@ -91,6 +100,91 @@ def make(out):
     print(f"wrote {out / 'images'}")
 
 
+VIDEO_SIZE = 64
+
+
+def video_frame(episode, t):
+    """Smooth camera frames (chroma is subsampled and the codecs are lossy,
+    so fine detail would not survive); every frame differs from its
+    neighbours by far more than the codecs' error."""
+    n = VIDEO_SIZE
+    y, x = np.mgrid[0:n, 0:n].astype(np.float32)
+    side = np.zeros((n, n, 3), dtype=np.uint8)
+    side[..., 0] = np.uint8(30 + 25 * t + 60 * episode)
+    side[..., 1] = np.uint8(40 + 2 * x)
+    side[..., 2] = np.uint8(200 - 2 * y)
+    wrist = np.full((n, n, 3), np.uint8(20 + 30 * t + 15 * episode), dtype=np.uint8)
+    band = (y >= 8 * t) & (y < 8 * t + 16)
+    wrist[band] = np.array([220, 220, 60], dtype=np.uint8)
+    return side, wrist
+
+
+def make_videos(out):
+    from PIL import Image
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = Path(out)
+    n = VIDEO_SIZE
+    features = {
+        "observation.images.side": {"dtype": "video", "shape": (n, n, 3), "names": ["height", "width", "channels"]},
+        "observation.images.wrist": {"dtype": "video", "shape": (n, n, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["vx", "grip"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    expect = out / "videos-expect"
+    (expect / "given").mkdir(parents=True, exist_ok=True)
+    values = {"episodes": []}
+    for codec, vcodec in [("av1", "libsvtav1"), ("h264", "h264")]:
+        ds = LeRobotDataset.create(
+            repo_id=f"expo-ft/golden-videos-{codec}",
+            fps=10,
+            features=features,
+            root=out / f"videos-{codec}",
+            robot_type="sim",
+            use_videos=True,
+            vcodec=vcodec,
+        )
+        values["episodes"] = []
+        for episode, length in enumerate([6, 5]):
+            frames = []
+            for t in range(length):
+                state, action, _, _ = frame_values(episode, t)
+                side, wrist = video_frame(episode, t)
+                last = t == length - 1
+                reward = 1.0 if (last and episode == 0) else 0.0
+                ds.add_frame(
+                    {
+                        "observation.images.side": side,
+                        "observation.images.wrist": wrist,
+                        "observation.state": state,
+                        "action": action,
+                        "next.reward": np.array([reward], dtype=np.float32),
+                        "next.done": np.array([last], dtype=bool),
+                        "task": "pick the cube" if episode == 0 else "lift the cube",
+                    }
+                )
+                for cam, img in [("side", side), ("wrist", wrist)]:
+                    Image.fromarray(img).save(expect / "given" / f"ep{episode}-t{t}-{cam}.png")
+                frames.append({"state": state.tolist(), "action": action.tolist(), "reward": reward, "done": last})
+            ds.save_episode()
+            values["episodes"].append(frames)
+        ds.finalize()
+        # What LeRobot's own loader decodes from the files it wrote.
+        # (pyav: LeRobot's other backend; torchcodec needs FFmpeg libraries of its own build.)
+        back = LeRobotDataset(repo_id=f"expo-ft/golden-videos-{codec}", root=out / f"videos-{codec}", video_backend="pyav")
+        (expect / codec).mkdir(parents=True, exist_ok=True)
+        for i in range(back.num_frames):
+            item = back[i]
+            e, t = int(item["episode_index"]), int(item["frame_index"])
+            for cam in ["side", "wrist"]:
+                img = (item[f"observation.images.{cam}"].numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
+                Image.fromarray(np.transpose(img, (1, 2, 0))).save(expect / codec / f"ep{e}-t{t}-{cam}.png")
+        print(f"wrote {out / f'videos-{codec}'} ({back.num_frames} frames; LeRobot's video backend: {back.video_backend})")
+    (expect / "values.json").write_text(json.dumps(values))
+
+
 def check(root, expect_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -124,6 +218,8 @@ def check(root, expect_path):
 if __name__ == "__main__":
     if len(sys.argv) >= 3 and sys.argv[1] == "make":
         make(sys.argv[2])
+    elif len(sys.argv) >= 3 and sys.argv[1] == "make-videos":
+        make_videos(sys.argv[2])
     elif len(sys.argv) >= 4 and sys.argv[1] == "check":
         check(sys.argv[2], sys.argv[3])
     else:

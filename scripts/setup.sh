@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Project-local set-up: installs the libtorch that tch expects into .deps/python
+# (and, where missing, FFmpeg's development libraries from Debian's packages)
 # from the PyPI PyTorch wheel. Idempotent: a second run checks a stamp and exits.
 #
 # Two routes (see README "libtorch"):
@@ -21,6 +22,29 @@ stamp="$deps/setup-$route-torch-$torch_version.ok"
 
 python=${PYTHON:-python3}
 command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to fetch the PyTorch wheel from PyPI" >&2; exit 1; }
+
+# FFmpeg's libraries (LeRobot's MP4 video features, crates/lerobot's `video`
+# feature) and libclang (the binding generates its declarations at build
+# time), from Debian's packages; the decoders for AV1 (dav1d) and H.264 come
+# with libavcodec.
+debs="libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config"
+have_ffmpeg() {
+  command -v pkg-config >/dev/null && pkg-config --exists libavcodec libavformat libavutil libswscale &&
+    ls /usr/lib/llvm-*/lib/libclang*.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1
+}
+if ! have_ffmpeg; then
+  echo "setup: installing FFmpeg's development libraries and libclang ($debs) from Debian's packages" >&2
+  sudo=""
+  [ "$(id -u)" = 0 ] || sudo=sudo
+  if command -v apt-get >/dev/null && { [ -z "$sudo" ] || command -v sudo >/dev/null; }; then
+    $sudo apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends $debs >&2
+  fi
+  have_ffmpeg || {
+    echo "setup: FFmpeg's libraries (libavcodec, libavformat, libavutil, libswscale, with pkg-config files) and libclang are needed; on Debian or Ubuntu: apt-get install $debs" >&2
+    exit 1
+  }
+fi
 
 # openpi-client (PyPI), for the test that drives `expo-ft serve` the way an
 # openpi robot client does: PYTHONPATH=.deps/openpi-client.

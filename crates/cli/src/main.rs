@@ -146,6 +146,16 @@ fn main() -> Result<()> {
                 info.cuda_devices,
                 if info.cudnn_available { "yes" } else { "no" }
             );
+            let decoders = expo_lerobot::video::decoders();
+            if decoders.is_empty() {
+                println!("video:    not in this build (expo-lerobot without `video`)");
+            } else {
+                let list: Vec<String> = decoders
+                    .iter()
+                    .map(|(name, found)| format!("{name} {}", if *found { "yes" } else { "no" }))
+                    .collect();
+                println!("video:    FFmpeg decoders: {}", list.join(", "));
+            }
             Ok(())
         }
     }

@@ -16,13 +16,15 @@
 //! [`read`] turns such a dataset into [`expo_core::Episode`]s (cameras,
 //! state and action chosen by a [`Mapping`]); [`write`] writes episodes as
 //! one. Cameras are written as `image` features (PNG inside the parquet
-//! files, lossless). Reading `video` features (MP4) is not implemented: such
-//! a dataset is refused with an error that says so. Any other version is
-//! refused with one that names it (v2.x: how to convert).
+//! files, lossless); `video` features (MP4, AV1 or H.264 as LeRobot writes
+//! them) are read through FFmpeg's libraries ([`video`], the `video`
+//! feature, on by default). Any other version is refused with one that
+//! names it (v2.x: how to convert).
 
 pub mod image;
 pub mod info;
 pub mod read;
+pub mod video;
 pub mod write;
 
 pub use info::{Feature, Info};

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::image::{decode_png, resize};
 use crate::info::{fill_path, Feature, Info};
+use crate::video::Frames;
 use crate::{format_err, io_err, LeRobotError, Result};
 
 /// Which features become what (a TOML table, every field optional).
@@ -70,6 +71,19 @@ pub struct EpisodeInfo {
     pub data_file: i64,
     pub from_index: i64,
     pub to_index: i64,
+    /// Where the episode's frames are, per `video` feature.
+    pub videos: BTreeMap<String, VideoSpan>,
+}
+
+/// One episode's place in a `video` feature's files
+/// (`meta/episodes/`: `videos/<feature>/chunk_index`, `file_index`,
+/// `from_timestamp`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VideoSpan {
+    pub chunk: i64,
+    pub file: i64,
+    /// Seconds into the file where the episode's frame 0 is.
+    pub from_timestamp: f64,
 }
 
 /// A dataset's metadata, opened.
@@ -166,6 +180,18 @@ fn floats_at(col: &ArrayRef, i: usize, what: &str, path: &Path) -> Result<Vec<f3
     }
 }
 
+/// Row `i` of a float scalar column, as f64 (timestamps).
+fn f64_at(col: &ArrayRef, i: usize, what: &str, path: &Path) -> Result<f64> {
+    if col.is_null(i) {
+        return Err(format_err(path, format!("{what}: null at row {i}")));
+    }
+    match col.data_type() {
+        DataType::Float64 => Ok(col.as_primitive::<Float64Type>().value(i)),
+        DataType::Float32 => Ok(f64::from(col.as_primitive::<Float32Type>().value(i))),
+        _ => Ok(f64::from(floats_at(col, i, what, path)?[0])),
+    }
+}
+
 /// Row `i` of a boolean column (a scalar or a one-element list).
 fn bool_at(col: &ArrayRef, i: usize, what: &str, path: &Path) -> Result<bool> {
     if col.is_null(i) {
@@ -236,10 +262,28 @@ impl Dataset {
         if files.is_empty() {
             return Err(format_err(root, "no meta/episodes/**/*.parquet"));
         }
+        let video_keys: Vec<&String> = info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, _)| k)
+            .collect();
         let mut episodes = Vec::new();
         for path in &files {
             for batch in read_batches(path)? {
                 let get = |name: &str| column(&batch, name, path);
+                let video_cols = video_keys
+                    .iter()
+                    .map(|k| {
+                        let c = |what: &str| get(&format!("videos/{k}/{what}"));
+                        Ok((
+                            (*k).clone(),
+                            c("chunk_index")?,
+                            c("file_index")?,
+                            c("from_timestamp")?,
+                        ))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
                 let (ep, len) = (get("episode_index")?, get("length")?);
                 let (chunk, file) = (get("data/chunk_index")?, get("data/file_index")?);
                 let (from, to) = (get("dataset_from_index")?, get("dataset_to_index")?);
@@ -264,6 +308,18 @@ impl Dataset {
                         }
                         _ => Vec::new(),
                     };
+                    let mut videos = BTreeMap::new();
+                    for (key, chunk, file, from) in &video_cols {
+                        let what = format!("videos/{key}/from_timestamp");
+                        videos.insert(
+                            key.clone(),
+                            VideoSpan {
+                                chunk: int_at(chunk, i, "videos/*/chunk_index", path)?,
+                                file: int_at(file, i, "videos/*/file_index", path)?,
+                                from_timestamp: f64_at(from, i, &what, path)?,
+                            },
+                        );
+                    }
                     episodes.push(EpisodeInfo {
                         episode_index: int_at(ep, i, "episode_index", path)?,
                         length: int_at(len, i, "length", path)?,
@@ -272,6 +328,7 @@ impl Dataset {
                         data_file: int_at(file, i, "data/file_index", path)?,
                         from_index: int_at(from, i, "dataset_from_index", path)?,
                         to_index: int_at(to, i, "dataset_to_index", path)?,
+                        videos,
                     });
                 }
             }
@@ -417,15 +474,6 @@ pub fn read(
 ) -> Result<Imported> {
     let ds = Dataset::open(root)?;
     let cameras = ds.cameras(mapping)?;
-    for (feature, _) in &cameras {
-        if ds.info.features[feature].dtype == "video" {
-            return Err(LeRobotError::Unsupported(format!(
-                "feature {feature:?} is a video (MP4 under videos/): reading video features is \
-                 not implemented yet; this build reads `image` features (PNG in the parquet \
-                 files, LeRobotDataset.create(..., use_videos=False))"
-            )));
-        }
-    }
     let state_f = ds.vector_feature(&mapping.state, "state")?;
     let action_f = ds.vector_feature(&mapping.action, "action")?;
     let (p, a) = (state_f.shape[0], action_f.shape[0]);
@@ -488,6 +536,13 @@ pub fn read(
         }
     }
 
+    // Video cameras: every file they need, decoded once (frames resized
+    // to the camera's size as they come out of the decoder).
+    let videos = decode_videos(&ds, &cameras, &observation_spec)?;
+    let by_index: BTreeMap<i64, &EpisodeInfo> =
+        ds.episodes.iter().map(|e| (e.episode_index, e)).collect();
+    let tolerance = 0.5 / ds.info.fps;
+
     // Every frame, grouped by episode.
     let mut frames: BTreeMap<i64, Vec<(i64, StepRecord)>> = BTreeMap::new();
     let files: BTreeSet<(i64, i64)> = ds
@@ -512,22 +567,40 @@ pub fn read(
             let source_col = opt("expo.source");
             let image_cols = cameras
                 .iter()
+                .filter(|(f, _)| !videos.is_video(f))
                 .map(|(f, name)| Ok((name.clone(), col(f)?)))
                 .collect::<Result<Vec<_>>>()?;
+            let video_cams: Vec<&(String, String)> =
+                cameras.iter().filter(|(f, _)| videos.is_video(f)).collect();
+            let ts_col = if video_cams.is_empty() {
+                None
+            } else {
+                Some(col("timestamp")?)
+            };
             for i in 0..batch.num_rows() {
+                let episode_index = int_at(ep_col, i, "episode_index", &path)?;
                 let mut obs = Observation {
                     cameras: BTreeMap::new(),
                     proprio: floats_at(state_col, i, &mapping.state, &path)?,
                 };
                 for (name, c) in &image_cols {
                     let img = image_at(c, i, name, &path)?;
-                    let spec = observation_spec
-                        .cameras
-                        .iter()
-                        .find(|s| &s.name == name)
-                        .ok_or_else(|| LeRobotError::Mapping(format!("camera {name:?}")))?;
+                    let spec = camera_spec(&observation_spec, name)?;
                     obs.cameras
                         .insert(name.clone(), resize(&img, spec.height, spec.width));
+                }
+                if let Some(ts_col) = ts_col {
+                    let t = f64_at(ts_col, i, "timestamp", &path)?;
+                    let info = by_index.get(&episode_index).ok_or_else(|| {
+                        format_err(
+                            &path,
+                            format!("row {i}: episode {episode_index} is not in meta/episodes"),
+                        )
+                    })?;
+                    for (feature, name) in &video_cams {
+                        let img = videos.frame(feature, info, t, tolerance)?;
+                        obs.cameras.insert(name.clone(), img.clone());
+                    }
                 }
                 let action = floats_at(action_col, i, &mapping.action, &path)?;
                 if obs.proprio.len() != p || action.len() != a {
@@ -570,7 +643,7 @@ pub fn read(
                     success,
                 };
                 frames
-                    .entry(int_at(ep_col, i, "episode_index", &path)?)
+                    .entry(episode_index)
                     .or_default()
                     .push((int_at(fi_col, i, "frame_index", &path)?, step));
             }
@@ -688,6 +761,102 @@ pub fn read(
         action_spec,
         episode_tasks,
         unused_features,
+    })
+}
+
+fn camera_spec<'a>(spec: &'a ObservationSpec, name: &str) -> Result<&'a CameraSpec> {
+    spec.cameras
+        .iter()
+        .find(|s| s.name == name)
+        .ok_or_else(|| LeRobotError::Mapping(format!("camera {name:?}")))
+}
+
+/// The decoded files of the mapped `video` features, by (feature, chunk,
+/// file).
+struct Videos {
+    root: PathBuf,
+    features: BTreeSet<String>,
+    files: BTreeMap<(String, i64, i64), (PathBuf, Frames)>,
+}
+
+impl Videos {
+    fn is_video(&self, feature: &str) -> bool {
+        self.features.contains(feature)
+    }
+
+    /// The frame of `feature` at the episode's frame timestamp `t`.
+    fn frame(&self, feature: &str, info: &EpisodeInfo, t: f64, tolerance: f64) -> Result<&Image> {
+        let span = info.videos.get(feature).ok_or_else(|| {
+            format_err(
+                &self.root.join("meta/episodes"),
+                format!(
+                    "episode {}: no videos/{feature}/ columns",
+                    info.episode_index
+                ),
+            )
+        })?;
+        let (path, frames) = self
+            .files
+            .get(&(feature.to_string(), span.chunk, span.file))
+            .ok_or_else(|| {
+                format_err(
+                    &self.root,
+                    format!(
+                        "{feature}: file {}/{} was not decoded",
+                        span.chunk, span.file
+                    ),
+                )
+            })?;
+        frames.at(span.from_timestamp + t, tolerance).map_err(|e| {
+            format_err(
+                path,
+                format!(
+                    "episode {} at {t:.4} s (from {:.4} s): {e}",
+                    info.episode_index, span.from_timestamp
+                ),
+            )
+        })
+    }
+}
+
+fn decode_videos(
+    ds: &Dataset,
+    cameras: &[(String, String)],
+    spec: &ObservationSpec,
+) -> Result<Videos> {
+    let mut files = BTreeMap::new();
+    let mut features = BTreeSet::new();
+    for (feature, name) in cameras {
+        if ds.info.features[feature].dtype != "video" {
+            continue;
+        }
+        features.insert(feature.clone());
+        let template = ds.info.video_path.as_deref().ok_or_else(|| {
+            format_err(
+                &ds.root.join("meta/info.json"),
+                format!("{feature} is a video feature but `video_path` is not set"),
+            )
+        })?;
+        let cam = camera_spec(spec, name)?;
+        let (h, w) = (cam.height, cam.width);
+        let wanted: BTreeSet<(i64, i64)> = ds
+            .episodes
+            .iter()
+            .filter_map(|e| e.videos.get(feature))
+            .map(|v| (v.chunk, v.file))
+            .collect();
+        for (chunk, file) in wanted {
+            let path = ds
+                .root
+                .join(fill_path(template, chunk, file, Some(feature))?);
+            let frames = crate::video::decode(&path, &mut |img| resize(&img, h, w))?;
+            files.insert((feature.clone(), chunk, file), (path, frames));
+        }
+    }
+    Ok(Videos {
+        root: ds.root.clone(),
+        features,
+        files,
     })
 }
 

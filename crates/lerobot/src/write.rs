@@ -466,6 +466,8 @@ pub fn write(
             data_file: file,
             from_index: from,
             to_index: index,
+            // Cameras are written as `image` features, not videos.
+            videos: Default::default(),
         });
         if rows.png_bytes > DATA_FILE_MB * 1024 * 1024 {
             flush(std::mem::take(&mut rows), chunk, file)?;

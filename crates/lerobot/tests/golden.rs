@@ -188,11 +188,16 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 #[test]
-fn video_features_and_other_versions_are_refused_with_what_to_do() {
+fn a_video_feature_without_its_files_and_other_versions_are_refused_with_what_to_do() {
+    // Said to be a video, but meta/episodes has no videos/<feature>/ columns.
     let video = edited(|i| i["features"]["observation.images.side"]["dtype"] = "video".into());
     let err = read(video.path(), &Mapping::default(), None, "t").unwrap_err();
-    assert!(matches!(err, LeRobotError::Unsupported(_)), "{err}");
-    assert!(err.to_string().contains("use_videos=False"), "{err}");
+    assert!(matches!(err, LeRobotError::Format { .. }), "{err}");
+    assert!(
+        err.to_string()
+            .contains("videos/observation.images.side/chunk_index"),
+        "{err}"
+    );
     let v21 = edited(|i| i["codebase_version"] = "v2.1".into());
     let err = read(v21.path(), &Mapping::default(), None, "t")
         .unwrap_err()

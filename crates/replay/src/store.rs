@@ -37,6 +37,8 @@ const HEADER_FILE: &str = "store.json";
 const EPISODE_DIR: &str = "episodes";
 const EPISODE_EXT: &str = "ep";
 const QUARANTINE_DIR: &str = "quarantine";
+/// The temporary name's extension while an episode file begins.
+const BEGIN_EXT: &str = "begin";
 
 #[derive(Debug, Error)]
 #[non_exhaustive]
@@ -262,37 +264,61 @@ impl EpisodeStore {
         Ok(self.episode_ids()?.last().map_or(0, |id| id + 1))
     }
 
-    /// Starts a new episode file; fails if that id already exists.
+    /// Starts a new episode file; fails if that id already exists. The file
+    /// appears under its name only with its Begin record durable in it: the
+    /// record is written and synced under a temporary name
+    /// (`NNNNNNNN.ep.begin`), then linked into place (which, unlike a
+    /// rename, refuses an existing name), so a process killed at any moment
+    /// leaves either no episode file or one that reads as an episode with
+    /// its steps so far, never an empty file.
     pub fn begin(&self, meta: EpisodeMeta) -> Result<EpisodeWriter, StoreError> {
         let path = self.episode_path(meta.id);
+        let dir = self.dir.join(EPISODE_DIR);
+        let exists = || StoreError::Exists {
+            id: meta.id,
+            path: path.clone(),
+        };
+        if path.exists() {
+            return Err(exists());
+        }
+        let tmp = path.with_extension(format!("{EPISODE_EXT}.{BEGIN_EXT}"));
+        // Left by a process killed while beginning this id: never an episode.
+        match fs::remove_file(&tmp) {
+            Err(e) if e.kind() != io::ErrorKind::NotFound => {
+                return Err(io_err("delete", &tmp)(e));
+            }
+            _ => {}
+        }
         let file = OpenOptions::new()
             .write(true)
             .create_new(true)
-            .open(&path)
-            .map_err(|e| match e.kind() {
-                io::ErrorKind::AlreadyExists => StoreError::Exists {
-                    id: meta.id,
-                    path: path.clone(),
-                },
-                _ => StoreError::Io {
-                    op: "create",
-                    path: path.clone(),
-                    source: e,
-                },
-            })?;
-        // The file's directory entry is durable before any of its steps is
-        // acknowledged (a sync of the file alone does not make the name so).
-        sync_dir(&self.dir.join(EPISODE_DIR))?;
+            .open(&tmp)
+            .map_err(io_err("create", &tmp))?;
         let mut writer = EpisodeWriter {
             file: BufWriter::new(file),
-            path,
-            dir: self.dir.join(EPISODE_DIR),
+            path: tmp.clone(),
+            dir: dir.clone(),
             observation_spec: self.header.observation_spec.clone(),
             action_spec: self.header.action_spec.clone(),
             id: meta.id,
             steps: 0,
         };
-        writer.write_record(&Record::Begin(meta))?;
+        writer.write_record(&Record::Begin(meta.clone()))?;
+        writer.sync()?;
+        match fs::hard_link(&tmp, &path) {
+            Ok(()) => {}
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => return Err(exists()),
+            // A filesystem without hard links: one writer owns a store, so a
+            // rename after the check above is as good.
+            Err(_) => fs::rename(&tmp, &path).map_err(io_err("rename into", &path))?,
+        }
+        if tmp.exists() {
+            fs::remove_file(&tmp).map_err(io_err("delete", &tmp))?;
+        }
+        // The file's directory entry is durable before any of its steps is
+        // acknowledged (a sync of the file alone does not make the name so).
+        sync_dir(&dir)?;
+        writer.path = path;
         Ok(writer)
     }
 

@@ -396,3 +396,50 @@ fn quarantine_moves_a_damaged_file_aside_whole_and_counts_what_it_held() {
     assert!(complete.is_empty());
     assert_eq!(incomplete, vec![1]);
 }
+
+#[test]
+fn a_begun_episode_is_on_disk_with_its_begin_record_before_any_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    let meta = episode(5, 0).meta;
+    // A process killed right after begin(): the writer is gone unflushed.
+    let writer = store.begin(meta.clone()).unwrap();
+    std::mem::forget(writer);
+    match store.read(5).unwrap() {
+        EpisodeFile::Incomplete { meta: m, steps, .. } => {
+            assert_eq!(m, meta);
+            assert!(steps.is_empty());
+        }
+        EpisodeFile::Complete(_) => panic!("a begun episode reads complete"),
+    }
+    assert_eq!(store.episode_ids().unwrap(), vec![5]);
+    let names: Vec<String> = std::fs::read_dir(dir.path().join("episodes"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, vec!["00000005.ep"], "no temporary file is left");
+}
+
+#[test]
+fn a_begin_cut_short_leaves_no_episode_and_does_not_block_the_id() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = EpisodeStore::create_or_open(dir.path(), header()).unwrap();
+    // What a process killed inside begin() leaves: the temporary file, empty
+    // or part-written, never under the episode's name.
+    let tmp = dir.path().join("episodes/00000007.ep.begin");
+    std::fs::write(&tmp, [1u8, 2, 3]).unwrap();
+    assert!(store.episode_ids().unwrap().is_empty());
+    assert_eq!(store.next_id().unwrap(), 0);
+    let ep = episode(7, 3);
+    store.write_episode(&ep).unwrap();
+    match store.read(7).unwrap() {
+        EpisodeFile::Complete(e) => assert_eq!(e, ep),
+        EpisodeFile::Incomplete { .. } => panic!("incomplete"),
+    }
+    assert!(!tmp.exists());
+    // And begin() still refuses an id that exists.
+    assert!(matches!(
+        store.begin(ep.meta.clone()),
+        Err(StoreError::Exists { id: 7, .. })
+    ));
+}

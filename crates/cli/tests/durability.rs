@@ -1,8 +1,10 @@
 //! What `kill -9` cannot show: the order of the syscalls that make data
 //! durable, read from an `strace` of a tiny training run. Checked: an
-//! episode file's directory entry is fsynced before any of its steps is
-//! synced (acknowledged), and every checkpoint file, then the checkpoint
-//! directory, is fsynced before the swap, and the run directory after it.
+//! episode file's Begin record is synced under a temporary name before the
+//! file is linked under its own, the directory entry is fsynced after the
+//! link and before any of its steps is synced (acknowledged), and every
+//! checkpoint file, then the checkpoint directory, is fsynced before the
+//! swap, and the run directory after it.
 
 use std::path::Path;
 use std::process::Command;
@@ -23,7 +25,8 @@ fn calls(trace: &str) -> Vec<(String, String)> {
                 rest.split('"').nth(1)?.to_string()
             };
             let path = match name {
-                "openat" => rest.split('"').nth(1)?.to_string(),
+                // The first path argument, not the directory fd before it.
+                "openat" | "linkat" => rest.split('"').nth(1)?.to_string(),
                 _ => path,
             };
             let created = name == "openat" && rest.contains("O_CREAT");
@@ -55,7 +58,7 @@ fn durability_syscalls_come_in_the_order_that_makes_acknowledged_data_survive() 
         .arg(&trace)
         .args([
             "-e",
-            "trace=openat,fsync,fdatasync,rename,renameat,renameat2",
+            "trace=openat,fsync,fdatasync,rename,renameat,renameat2,link,linkat",
         ])
         .arg(env!("CARGO_BIN_EXE_expo-ft"))
         .args(["train", "--quiet", "--config"])
@@ -74,26 +77,42 @@ fn durability_syscalls_come_in_the_order_that_makes_acknowledged_data_survive() 
     let abs = |p: &Path| std::fs::canonicalize(p).unwrap().display().to_string();
     let episodes_dir = abs(&run.join("replay/episodes"));
 
-    // Episodes: created, directory fsynced, only then its steps synced.
+    // Episodes: the Begin record written and synced as NNNNNNNN.ep.begin,
+    // linked into place as NNNNNNNN.ep, the directory fsynced, and only
+    // then a step synced. (After the link the temporary name is removed,
+    // so strace shows the descriptor as "... .ep.begin (deleted)".)
     let mut checked = 0;
     for (i, (name, path)) in calls.iter().enumerate() {
-        if name != "create" || !path.ends_with(".ep") {
+        if name != "create" || !path.ends_with(".ep.begin") {
             continue;
         }
         let file = path.rsplit('/').next().unwrap();
-        let first_sync = calls[i..]
+        let syncs: Vec<usize> = calls[i..]
             .iter()
-            .position(|(n, p)| (n == "fdatasync" || n == "fsync") && p.ends_with(file))
+            .enumerate()
+            .filter(|(_, (n, p))| (n == "fdatasync" || n == "fsync") && p.contains(file))
+            .map(|(k, _)| i + k)
+            .collect();
+        let link = calls[i..]
+            .iter()
+            .position(|(n, p)| n.starts_with("link") && p.ends_with(file))
             .map(|k| i + k);
-        let Some(first_sync) = first_sync else {
+        let (Some(&begin_synced), Some(link)) = (syncs.first(), link) else {
+            panic!("episode {file}: no sync of its Begin record or no link into place");
+        };
+        assert!(
+            begin_synced < link,
+            "episode {file}: linked into place before its Begin record was synced"
+        );
+        let Some(&step_synced) = syncs.get(1) else {
             continue;
         };
-        let dir_synced = calls[i..first_sync]
+        let dir_synced = calls[link..step_synced]
             .iter()
             .any(|(n, p)| n == "fsync" && *p == episodes_dir);
         assert!(
             dir_synced,
-            "episode {file}: synced before its directory entry"
+            "episode {file}: a step synced before its directory entry"
         );
         checked += 1;
     }

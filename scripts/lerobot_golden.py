@@ -21,6 +21,12 @@ OUT_DIR/videos-expect/: every frame given to the writer
 loader decodes it back (`av1/...`, `h264/...`), and `values.json` with
 state, action, reward, done and task per frame.
 
+`to-videos SRC OUT [VCODEC]` copies a dataset whose cameras are `image`
+features (e.g. an `expo-ft export-lerobot`) into one whose cameras are
+`video` features, through LeRobot's own writer (VCODEC: libsvtav1, its
+default, or h264): the input of the video import's speed measurement
+(docs/lerobot.md).
+
 `check` loads EXPORTED_DIR with `LeRobotDataset` and compares every frame
 with EXPECT.json (written by the Rust test): exits 0 when every state,
 action and image agrees, else names the first difference.
@@ -185,6 +191,41 @@ def make_videos(out):
     (expect / "values.json").write_text(json.dumps(values))
 
 
+def to_videos(src, out, vcodec="libsvtav1"):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id="expo-ft/source", root=src)
+    skip = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+    features = {}
+    for k, f in ds.meta.features.items():
+        if k in skip:
+            continue
+        f = dict(f)
+        if f["dtype"] == "image":
+            f["dtype"] = "video"
+        f.pop("info", None)
+        features[k] = f
+    new = LeRobotDataset.create(
+        repo_id="expo-ft/videos", fps=ds.fps, features=features, root=out,
+        robot_type=ds.meta.robot_type, use_videos=True, vcodec=vcodec,
+    )
+    for e in range(ds.num_episodes):
+        lo = int(ds.meta.episodes["dataset_from_index"][e])
+        hi = int(ds.meta.episodes["dataset_to_index"][e])
+        for i in range(lo, hi):
+            item = ds[i]
+            frame = {"task": item["task"]}
+            for k, f in features.items():
+                v = item[k].numpy()
+                if f["dtype"] == "video":
+                    v = (np.transpose(v, (1, 2, 0)) * 255.0).round().astype(np.uint8)
+                frame[k] = v.reshape(f["shape"]) if f["dtype"] != "video" else v
+            new.add_frame(frame)
+        new.save_episode()
+    new.finalize()
+    print(f"wrote {out}: {new.num_episodes} episodes, {new.num_frames} frames, {vcodec}")
+
+
 def check(root, expect_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -220,6 +261,8 @@ if __name__ == "__main__":
         make(sys.argv[2])
     elif len(sys.argv) >= 3 and sys.argv[1] == "make-videos":
         make_videos(sys.argv[2])
+    elif len(sys.argv) >= 4 and sys.argv[1] == "to-videos":
+        to_videos(*sys.argv[2:5])
     elif len(sys.argv) >= 4 and sys.argv[1] == "check":
         check(sys.argv[2], sys.argv[3])
     else:

@@ -5,7 +5,8 @@
 //! implements it; the learner, its update thread, the server and
 //! checkpoints see methods only through these traits.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
 
 use expo_core::Observation;
 use rand_chacha::ChaCha8Rng;
@@ -72,6 +73,27 @@ pub trait Agent: Policy + Send + 'static {
     /// Counters and RNG state (checkpoints), as JSON.
     fn counters(&self) -> serde_json::Value;
     fn restore_counters(&mut self, counters: serde_json::Value) -> Result<(), AgentError>;
+    /// Weights loaded from a fixed base checkpoint that never train (with
+    /// pi0.5: the vision tower and the Gemma weights under LoRA).
+    /// Checkpoints leave them out and record the base checkpoint's path and
+    /// hash instead; `None`: every variable is checkpointed.
+    fn frozen_base(&self) -> Option<FrozenBase> {
+        None
+    }
+}
+
+/// A store's frozen weights and the base checkpoint they come from (see
+/// [`Agent::frozen_base`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrozenBase {
+    /// The var store holding them (its checkpoint file stem).
+    pub store: &'static str,
+    /// Their names in that store.
+    pub names: BTreeSet<String>,
+    /// The base checkpoint they were loaded from.
+    pub checkpoint: PathBuf,
+    /// Its SHA-256, hex.
+    pub sha256: String,
 }
 
 /// Every optimiser's checkpointable tensors, keyed `<optimiser>/<tensor>`,

@@ -7,11 +7,15 @@
 //! Chunks are flattened row-major: a chunk of `C` actions of dimension `A` is
 //! a `[C*A]` row whose first `A` values are the first action.
 
+use std::collections::{BTreeSet, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+
 use expo_core::{ActionSpec, Observation, ObservationSpec};
 use expo_nets::{
-    images_to_tensor, polyak_update, rows_to_tensor, EnsembleConfig, EnsembleMlp, FlowConfig,
-    FlowPolicy, ObsEncoder, ObsEncoderConfig, TanhGaussian, TanhGaussianConfig, Temperature,
-    TemperatureConfig,
+    images_to_tensor, polyak_update, rows_to_tensor, share_variables, EnsembleConfig, EnsembleMlp,
+    FlowConfig, FlowPolicy, ObsEncoder, ObsEncoderConfig, TanhGaussian, TanhGaussianConfig,
+    Temperature, TemperatureConfig,
 };
 use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
 use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom};
@@ -23,7 +27,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::agent::{Agent, Metrics, Policy, Published, Sampler};
+use crate::agent::{Agent, FrozenBase, Metrics, Policy, Published, Sampler};
 use crate::augment::{augment, AugmentConfig};
 use crate::AgentError;
 
@@ -485,7 +489,7 @@ impl Base {
 const PI05_ADAPTERS: &str = "lora";
 
 /// pi0.5's weights in a base var store, under the checkpoint's names.
-fn pi05_weights(vs: &VarStore) -> std::collections::HashMap<String, Tensor> {
+fn pi05_weights(vs: &VarStore) -> HashMap<String, Tensor> {
     let prefix = format!("{PI05_ADAPTERS}.");
     vs.variables()
         .into_iter()
@@ -655,6 +659,16 @@ pub struct ExpoFt {
     temperature: Temperature,
     base_vs: VarStore,
     base: Base,
+    /// The base store's frozen variables (pi0.5 under LoRA; none for the
+    /// flow policy): acting copies share them instead of copying them.
+    frozen: Arc<BTreeSet<String>>,
+    /// The base checkpoint they came from and its SHA-256.
+    base_source: Option<(PathBuf, String)>,
+    /// Where acting copies live (default: the learner's device).
+    acting_device: Device,
+    /// The frozen weights on `acting_device`, once, when that is another
+    /// device (every copy there shares them).
+    acting_frozen: Option<HashMap<String, Tensor>>,
     encoder_opt: Adam,
     critic_opt: Adam,
     edit_opt: Adam,
@@ -690,10 +704,18 @@ impl ExpoFt {
         let temperature = Temperature::new(alpha_vs.root() / "temperature", &cfg.temperature)?;
         let base_vs = VarStore::new(device);
         let base = Base::new(&base_vs, &layout, &cfg)?;
+        let mut base_source = None;
         if let Some(path) = cfg.pi05.as_ref().and_then(|p| p.checkpoint.as_ref()) {
             expo_pi05::load::load_checkpoint_into(&pi05_weights(&base_vs), path)
                 .map_err(pi05_error)?;
+            base_source = Some((path.clone(), sha256_of(path)?));
         }
+        let frozen: BTreeSet<String> = base_vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| !t.requires_grad())
+            .map(|(k, _)| k)
+            .collect();
         let encoder_opt = Adam::new(&encoder_vs, cfg.lr);
         let critic_opt = Adam::new(&critic_vs, cfg.lr);
         let edit_opt = Adam::new(&edit_vs, cfg.lr);
@@ -714,6 +736,10 @@ impl ExpoFt {
             temperature,
             base_vs,
             base,
+            frozen: Arc::new(frozen),
+            base_source,
+            acting_device: device,
+            acting_frozen: None,
             encoder_opt,
             critic_opt,
             edit_opt,
@@ -736,6 +762,36 @@ impl ExpoFt {
 
     pub fn device(&self) -> Device {
         self.device
+    }
+
+    /// Puts acting copies (those made from now on) on `device`: the
+    /// weights that train are copied there at every publish, the frozen
+    /// ones once, shared by every copy there.
+    pub fn set_acting_device(&mut self, device: Device) -> Result<(), AgentError> {
+        self.acting_frozen = if device == self.device || self.frozen.is_empty() {
+            None
+        } else {
+            let vars = self.base_vs.variables();
+            let mut on = HashMap::with_capacity(self.frozen.len());
+            for name in self.frozen.iter() {
+                let t = tch::no_grad(|| vars[name].f_to_device(device))?;
+                on.insert(name.clone(), t);
+            }
+            Some(on)
+        };
+        self.acting_device = device;
+        Ok(())
+    }
+
+    /// Where acting copies live.
+    pub fn acting_device(&self) -> Device {
+        self.acting_device
+    }
+
+    /// Names of the base policy's frozen variables (empty for the flow
+    /// policy).
+    pub fn frozen_names(&self) -> &BTreeSet<String> {
+        &self.frozen
     }
 
     /// Update rounds done so far.
@@ -1000,7 +1056,26 @@ impl ExpoFt {
     /// target heads, edit policy) as they are now, with its own RNG: what
     /// an acting thread uses while updates go on elsewhere.
     pub fn acting_copy(&self, seed: u64) -> Result<OtfPolicy, AgentError> {
-        let mut p = OtfPolicy::new(self.cfg.clone(), self.layout.clone(), seed, self.device)?;
+        let mut p = OtfPolicy::new(
+            self.cfg.clone(),
+            self.layout.clone(),
+            seed,
+            self.acting_device,
+            self.frozen.clone(),
+        )?;
+        if !self.frozen.is_empty() {
+            // Built with weights of its own, which this frees: the frozen
+            // ones exist once per device.
+            let own;
+            let source = match &self.acting_frozen {
+                Some(on) => on,
+                None => {
+                    own = self.base_vs.variables();
+                    &own
+                }
+            };
+            share_variables(&p.base_vs, source, &self.frozen)?;
+        }
         self.publish_into(&mut p)?;
         Ok(p)
     }
@@ -1236,6 +1311,9 @@ pub struct OtfPolicy {
     critic_target: EnsembleMlp,
     edit_vs: VarStore,
     edit: TanhGaussian,
+    /// The base store's frozen variables: shared with the agent (or with
+    /// the other copies on this device), never copied at a publish.
+    frozen: Arc<BTreeSet<String>>,
     rng: ChaCha8Rng,
     version: u64,
 }
@@ -1246,6 +1324,7 @@ impl OtfPolicy {
         layout: Layout,
         seed: u64,
         device: Device,
+        frozen: Arc<BTreeSet<String>>,
     ) -> Result<Self, AgentError> {
         let mut base_vs = VarStore::new(device);
         let base = Base::new(&base_vs, &layout, &cfg)?;
@@ -1280,6 +1359,7 @@ impl OtfPolicy {
             critic_target,
             edit_vs,
             edit,
+            frozen,
             rng: ChaCha8Rng::seed_from_u64(seed),
             version: 0,
         })
@@ -1307,13 +1387,26 @@ impl OtfPolicy {
         ]
     }
 
-    /// Copies `[base, encoder, critic heads, target heads, edit]` weights in.
+    /// Copies `[base, encoder, critic heads, target heads, edit]` weights in
+    /// (of the base, only what trains: the frozen weights are shared).
     fn copy_nets(&mut self, from: [&VarStore; 5], version: u64) -> Result<(), AgentError> {
-        for (t, f) in self.stores().into_iter().zip(from) {
-            expo_nets::hard_copy(t, f)?;
+        let none = BTreeSet::new();
+        for (i, (t, f)) in self.stores().into_iter().zip(from).enumerate() {
+            let skip = if i == 0 { &*self.frozen } else { &none };
+            expo_nets::hard_copy_except(t, f, skip)?;
         }
         self.version = version;
         Ok(())
+    }
+
+    /// Where this copy lives.
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// The base policy's variables, by name (tests compare storages).
+    pub fn base_variables(&self) -> HashMap<String, Tensor> {
+        self.base_vs.variables()
     }
 
     /// Copies another published policy's weights (and version) in.
@@ -1418,6 +1511,39 @@ impl Agent for ExpoFt {
         ExpoFt::restore_counters(self, c);
         Ok(())
     }
+    fn frozen_base(&self) -> Option<FrozenBase> {
+        let (checkpoint, sha256) = self.base_source.clone()?;
+        (!self.frozen.is_empty()).then(|| FrozenBase {
+            store: "base",
+            names: (*self.frozen).clone(),
+            checkpoint,
+            sha256,
+        })
+    }
+}
+
+/// The SHA-256 of a file, hex (read in 8 MiB pieces).
+fn sha256_of(path: &std::path::Path) -> Result<String, AgentError> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let fail = |e: std::io::Error| {
+        AgentError::Config(format!("pi0.5 base policy: hash {}: {e}", path.display()))
+    };
+    let mut f = std::fs::File::open(path).map_err(fail)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 8 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(fail)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// OTF's core: given candidate scores `[E, B, K]` of every ensemble member

@@ -5,7 +5,7 @@ pub mod agent;
 pub mod augment;
 pub mod expo_ft;
 
-pub use agent::{optimizer_tensors, Agent, Metrics, Policy, Published, Sampler};
+pub use agent::{optimizer_tensors, Agent, FrozenBase, Metrics, Policy, Published, Sampler};
 
 use thiserror::Error;
 

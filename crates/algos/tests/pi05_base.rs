@@ -165,3 +165,79 @@ fn a_pi05_checkpoint_loads_into_the_base() {
         "{msg}"
     );
 }
+
+/// The tiny pi0.5 under LoRA on both Gemmas with a frozen vision tower.
+fn lora_config() -> ExpoFtConfig {
+    let mut cfg = config(None);
+    let p = cfg.pi05.as_mut().unwrap();
+    let lora = expo_pi05::LoraConfig {
+        rank: 2,
+        alpha: 4.0,
+        zero_init_b: false,
+    };
+    p.model.vlm_lora = Some(lora.clone());
+    p.model.expert_lora = Some(lora);
+    p.model.freeze_vision = true;
+    cfg
+}
+
+#[test]
+fn acting_copies_share_the_frozen_pi05_weights_and_a_publish_copies_only_what_trains() {
+    let _t = torch_lock();
+    let mut agent = ExpoFt::new(lora_config(), layout(), 0, Device::Cpu).unwrap();
+    let frozen = agent.frozen_names().clone();
+    let (_, base) = agent
+        .var_stores()
+        .into_iter()
+        .find(|(n, _)| *n == "base")
+        .unwrap();
+    let mine = base.variables();
+    assert!(frozen.iter().any(|k| k.contains("vision_tower")));
+    assert!(frozen
+        .iter()
+        .any(|k| k.contains("language_model") && k.contains("q_proj")));
+    assert!(frozen.iter().all(|k| !k.starts_with("lora.")));
+    assert!(!frozen.contains("action_in_proj.weight"));
+    let mut copies: Vec<_> = (0..3).map(|s| agent.acting_copy(s).unwrap()).collect();
+    for copy in &copies {
+        for (k, v) in copy.base_variables() {
+            let shared = v.data_ptr() == mine[&k].data_ptr();
+            assert_eq!(shared, frozen.contains(&k), "{k}");
+            assert!(v.equal(&mine[&k]), "{k}");
+        }
+    }
+    // An update round moves what trains; a publish brings it over and the
+    // frozen weights stay one storage.
+    agent.update(|_, n, _| Ok(batch(n as i64))).unwrap();
+    let before: Vec<(String, Tensor)> = copies[0]
+        .base_variables()
+        .into_iter()
+        .map(|(k, v)| (k, v.copy()))
+        .collect();
+    let moved = before
+        .iter()
+        .filter(|(k, v)| !frozen.contains(k) && !v.equal(&mine[k]))
+        .count();
+    assert!(moved > 0, "the update round changed nothing that trains");
+    let copy = &mut copies[0];
+    agent.publish_into(copy).unwrap();
+    for (k, v) in copy.base_variables() {
+        assert!(v.equal(&mine[&k]), "{k}");
+        assert_eq!(
+            v.data_ptr() == mine[&k].data_ptr(),
+            frozen.contains(&k),
+            "{k}"
+        );
+    }
+    // A copy acts as the agent's weights say: two copies, one seed, one chunk.
+    let mut twin = agent.acting_copy(0).unwrap();
+    assert_eq!(
+        copy.act(&observation()).unwrap().chunk,
+        twin.act(&observation()).unwrap().chunk
+    );
+    // On CPU the acting device may be named apart from the learner's: the
+    // same code path (the frozen weights are the agent's there).
+    agent.set_acting_device(Device::Cpu).unwrap();
+    let c = agent.acting_copy(1).unwrap();
+    assert_eq!(c.device(), Device::Cpu);
+}

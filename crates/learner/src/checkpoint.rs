@@ -10,6 +10,10 @@
 //! `optimizers.safetensors` (keys `<optimiser>/m.<var>`, `<optimiser>/v.<var>`),
 //! `state.json` (agent counters and RNG, optimiser step counts, trainer state,
 //! and the CRC-32 of every tensor file) and `config.toml` (the run's config).
+//! With a pi0.5 base under LoRA, `base.safetensors` holds only what trains
+//! (adapters, the action and time projections): the frozen weights are the
+//! base checkpoint's, whose path and SHA-256 `state.json` records, and a
+//! resume from another base file is refused.
 //!
 //! Every file is fsynced, then the directory, then the swap's parent. A
 //! checkpoint loads only if each tensor file matches its checksum and every
@@ -27,9 +31,26 @@ use tch::Tensor;
 use crate::state::TrainerState;
 use crate::{LearnerError, TrainConfig};
 
-/// 2: the critic's encoder in a file of its own, no target encoder and no
-/// base-policy target (version 1 held both).
-pub const CHECKPOINT_VERSION: u32 = 2;
+/// 3: a base policy with frozen weights from a base checkpoint (pi0.5
+/// under LoRA) is saved without them, `state.json` naming that checkpoint
+/// and its SHA-256 (`frozen_base`). 2: the critic's encoder in a file of
+/// its own, no target encoder and no base-policy target (version 1 held
+/// both). Versions 2 and 3 are read.
+pub const CHECKPOINT_VERSION: u32 = 3;
+const READS: [u32; 2] = [2, 3];
+
+/// Where a checkpoint's left-out frozen weights come from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FrozenRecord {
+    /// The tensor file they were left out of.
+    store: String,
+    /// The base checkpoint, as the run's config names it, and its SHA-256.
+    checkpoint: PathBuf,
+    sha256: String,
+    /// How many variables were left out.
+    tensors: usize,
+}
 
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -43,6 +64,9 @@ struct StateFile {
     /// written before checksums were kept: those load unchecked).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     checksums: BTreeMap<String, u32>,
+    /// Frozen base weights left out of their tensor file (version 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    frozen_base: Option<FrozenRecord>,
 }
 
 fn io(what: String) -> impl FnOnce(std::io::Error) -> LearnerError {
@@ -66,11 +90,27 @@ pub fn save<A: Agent>(
     }
     fs::create_dir_all(&tmp).map_err(io(format!("create {}", tmp.display())))?;
     let mut checksums = BTreeMap::new();
+    let frozen = agent.frozen_base();
     for (name, vs) in agent.var_stores() {
         let file = format!("{name}.safetensors");
         let path = tmp.join(&file);
-        vs.save(&path)
-            .map_err(torch(format!("save {}", path.display())))?;
+        match &frozen {
+            Some(f) if f.store == name => {
+                // Only what trains; the frozen weights are the base
+                // checkpoint's, named in state.json.
+                let mut named: Vec<(String, Tensor)> = vs
+                    .variables()
+                    .into_iter()
+                    .filter(|(k, _)| !f.names.contains(k))
+                    .collect();
+                named.sort_by(|a, b| a.0.cmp(&b.0));
+                Tensor::write_safetensors(&named, &path)
+                    .map_err(torch(format!("save {}", path.display())))?;
+            }
+            _ => vs
+                .save(&path)
+                .map_err(torch(format!("save {}", path.display())))?,
+        }
         checksums.insert(file, sync_and_checksum(&path)?);
     }
     let (tensors, optimizer_steps) = optimizer_tensors(agent);
@@ -84,6 +124,12 @@ pub fn save<A: Agent>(
         optimizer_steps,
         trainer: trainer.clone(),
         checksums,
+        frozen_base: frozen.map(|f| FrozenRecord {
+            store: f.store.to_string(),
+            checkpoint: f.checkpoint,
+            sha256: f.sha256,
+            tensors: f.names.len(),
+        }),
     };
     let json =
         serde_json::to_vec_pretty(&state).map_err(|e| LearnerError::Checkpoint(e.to_string()))?;
@@ -191,6 +237,75 @@ pub fn load_config(dir: &Path) -> Result<TrainConfig, LearnerError> {
     TrainConfig::from_file(&dir.join("config.toml"))
 }
 
+/// A checkpoint without its frozen base weights loads only into an agent
+/// whose base checkpoint is the same file (by SHA-256).
+fn check_base(
+    dir: &Path,
+    rec: &FrozenRecord,
+    now: Option<&expo_algos::FrozenBase>,
+) -> Result<(), LearnerError> {
+    let Some(now) = now else {
+        return Err(LearnerError::Checkpoint(format!(
+            "{} leaves out the frozen weights of base checkpoint {} (sha256 {}), but this              run's base policy has no base checkpoint to take them from",
+            dir.display(),
+            rec.checkpoint.display(),
+            rec.sha256
+        )));
+    };
+    if now.sha256 != rec.sha256 || now.store != rec.store || now.names.len() != rec.tensors {
+        return Err(LearnerError::Checkpoint(format!(
+            "{} was made from base checkpoint {} (sha256 {}, {} frozen tensors); this run's              base checkpoint {} has sha256 {} ({} frozen tensors): resume with the file the              run started from",
+            dir.display(),
+            rec.checkpoint.display(),
+            rec.sha256,
+            rec.tensors,
+            now.checkpoint.display(),
+            now.sha256,
+            now.names.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Loads a tensor file that holds every variable of `vs` but the `frozen`
+/// ones, which stay as the base checkpoint set them.
+fn load_trainable(
+    path: &Path,
+    vs: &mut tch::nn::VarStore,
+    frozen: &std::collections::BTreeSet<String>,
+) -> Result<(), LearnerError> {
+    let named =
+        Tensor::read_safetensors(path).map_err(torch(format!("load {}", path.display())))?;
+    let vars = vs.variables();
+    let want: std::collections::BTreeSet<&String> =
+        vars.keys().filter(|k| !frozen.contains(*k)).collect();
+    let got: std::collections::BTreeSet<&String> = named.iter().map(|(k, _)| k).collect();
+    if want != got {
+        let missing: Vec<&&String> = want.difference(&got).take(5).collect();
+        let extra: Vec<&&String> = got.difference(&want).take(5).collect();
+        return Err(LearnerError::Checkpoint(format!(
+            "{}: holds other variables than the base policy's trainable ones (missing              {missing:?}, unexpected {extra:?})",
+            path.display()
+        )));
+    }
+    tch::no_grad(|| -> Result<(), LearnerError> {
+        for (k, t) in &named {
+            let mut v = vars[k].shallow_clone();
+            if v.size() != t.size() {
+                return Err(LearnerError::Checkpoint(format!(
+                    "{}: {k} has shape {:?}, the model's {:?}",
+                    path.display(),
+                    t.size(),
+                    v.size()
+                )));
+            }
+            v.f_copy_(t)
+                .map_err(torch(format!("load {k} from {}", path.display())))?;
+        }
+        Ok(())
+    })
+}
+
 /// Restores `agent` (built with the checkpoint's config) and returns the
 /// trainer state.
 pub fn load<A: Agent>(dir: &Path, agent: &mut A) -> Result<TrainerState, LearnerError> {
@@ -198,19 +313,27 @@ pub fn load<A: Agent>(dir: &Path, agent: &mut A) -> Result<TrainerState, Learner
         .map_err(io(format!("read {}", dir.join("state.json").display())))?;
     let state: StateFile = serde_json::from_slice(&text)
         .map_err(|e| LearnerError::Checkpoint(format!("{}/state.json: {e}", dir.display())))?;
-    if state.version != CHECKPOINT_VERSION {
+    if !READS.contains(&state.version) {
         return Err(LearnerError::Checkpoint(format!(
-            "{} is checkpoint version {}, this build reads version {CHECKPOINT_VERSION}",
+            "{} is checkpoint version {}, this build reads versions {READS:?}",
             dir.display(),
             state.version
         )));
+    }
+    let frozen = agent.frozen_base();
+    if let Some(rec) = &state.frozen_base {
+        check_base(dir, rec, frozen.as_ref())?;
     }
     for (name, vs) in agent.var_stores_mut() {
         let file = format!("{name}.safetensors");
         verify(dir, &file, &state)?;
         let path = dir.join(&file);
-        vs.load(&path)
-            .map_err(torch(format!("load {}", path.display())))?;
+        match (&state.frozen_base, &frozen) {
+            (Some(rec), Some(f)) if rec.store == name => load_trainable(&path, vs, &f.names)?,
+            _ => vs
+                .load(&path)
+                .map_err(torch(format!("load {}", path.display())))?,
+        }
         for (k, t) in vs.variables() {
             check_finite(&path, &k, &t)?;
         }

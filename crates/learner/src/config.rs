@@ -15,8 +15,15 @@ use crate::LearnerError;
 pub struct TrainConfig {
     /// Seeds networks, sampling, env episodes and the simulated human.
     pub seed: u64,
-    /// Where the networks live and learn: `"cpu"` or `"cuda"` (device 0).
+    /// Where the networks live and learn: `"cpu"`, `"cuda"` (device 0) or
+    /// `"cuda:N"`.
     pub device: ComputeDevice,
+    /// Where the acting copies live (the policy that drives the robots and
+    /// the evaluations), when not `device`: e.g. `device = "cuda:0"`,
+    /// `acting_device = "cuda:1"`. The weights that train are copied there
+    /// after every update round; frozen base weights once.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub acting_device: Option<ComputeDevice>,
     pub task: CubePickConfig,
     pub demos: DemoConfig,
     pub sft: SftConfig,
@@ -32,27 +39,74 @@ pub struct TrainConfig {
     pub gym: Option<crate::task::GymTask>,
 }
 
-/// The learner's tensor device.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+/// A tensor device: `"cpu"`, `"cuda"` (device 0) or `"cuda:N"`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum ComputeDevice {
     #[default]
     Cpu,
-    Cuda,
+    Cuda(usize),
 }
 
 impl ComputeDevice {
-    /// The libtorch device; CUDA must be there.
+    /// The libtorch device; that CUDA device must be there.
     pub fn tch(self) -> Result<tch::Device, crate::LearnerError> {
         match self {
             ComputeDevice::Cpu => Ok(tch::Device::Cpu),
-            ComputeDevice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
-            ComputeDevice::Cuda => Err(crate::LearnerError::Config(
-                "device = \"cuda\" but libtorch sees no CUDA device (a CPU build of libtorch, \
+            ComputeDevice::Cuda(i) if tch::Cuda::is_available() => {
+                let n = tch::Cuda::device_count();
+                if (i as i64) < n {
+                    Ok(tch::Device::Cuda(i))
+                } else {
+                    Err(crate::LearnerError::Config(format!(
+                        "device \"{self}\" but libtorch sees {n} CUDA device(s)"
+                    )))
+                }
+            }
+            ComputeDevice::Cuda(_) => Err(crate::LearnerError::Config(format!(
+                "device \"{self}\" but libtorch sees no CUDA device (a CPU build of libtorch, \
                  or no GPU here)"
-                    .into(),
-            )),
+            ))),
         }
+    }
+}
+
+impl std::fmt::Display for ComputeDevice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ComputeDevice::Cpu => f.write_str("cpu"),
+            ComputeDevice::Cuda(0) => f.write_str("cuda"),
+            ComputeDevice::Cuda(i) => write!(f, "cuda:{i}"),
+        }
+    }
+}
+
+impl std::str::FromStr for ComputeDevice {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("expected \"cpu\", \"cuda\" or \"cuda:N\", got {s:?}");
+        match s {
+            "cpu" => Ok(ComputeDevice::Cpu),
+            "cuda" => Ok(ComputeDevice::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(ComputeDevice::Cuda)
+                .ok_or_else(bad),
+        }
+    }
+}
+
+impl Serialize for ComputeDevice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for ComputeDevice {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -343,7 +397,7 @@ mod tests {
             include_str!("../../../configs/pi05-cube-pick-c4.toml"),
         ] {
             let cfg = TrainConfig::from_toml(text).unwrap();
-            assert_eq!(cfg.device, ComputeDevice::Cuda);
+            assert_eq!(cfg.device, ComputeDevice::Cuda(0));
             assert_eq!(cfg.task.image_size, 224);
             let a = &cfg.agent;
             assert_eq!(a.num_samples, 8);
@@ -362,12 +416,31 @@ mod tests {
     #[test]
     fn cuda_without_a_gpu_is_an_error_that_says_so() {
         assert_eq!(ComputeDevice::Cpu.tch().unwrap(), tch::Device::Cpu);
-        match ComputeDevice::Cuda.tch() {
+        match ComputeDevice::Cuda(0).tch() {
             Ok(d) => assert!(tch::Cuda::is_available() && d == tch::Device::Cuda(0)),
             Err(e) => assert!(e.to_string().contains("no CUDA device"), "{e}"),
         }
         let err = TrainConfig::from_toml("device = \"tpu\"\n").unwrap_err();
         assert!(err.to_string().contains("tpu"), "{err}");
+        assert!(err.to_string().contains("cuda:N"), "{err}");
+        // Devices by number, and the learner's and the actors' apart.
+        let cfg =
+            TrainConfig::from_toml("device = \"cuda:0\"\nacting_device = \"cuda:1\"\n").unwrap();
+        assert_eq!(cfg.device, ComputeDevice::Cuda(0));
+        assert_eq!(cfg.acting_device, Some(ComputeDevice::Cuda(1)));
+        assert_eq!(
+            TrainConfig::from_toml(&cfg.to_toml().unwrap()).unwrap(),
+            cfg
+        );
+        assert!(cfg.to_toml().unwrap().contains("device = \"cuda\"\n"));
+        for bad in ["cuda:", "cuda:x", "cuda:-1", "gpu:1"] {
+            let err = TrainConfig::from_toml(&format!("device = \"{bad}\"\n")).unwrap_err();
+            assert!(err.to_string().contains("cuda:N"), "{bad}: {err}");
+        }
+        if !tch::Cuda::is_available() {
+            let err = ComputeDevice::Cuda(3).tch().unwrap_err();
+            assert!(err.to_string().contains("cuda:3"), "{err}");
+        }
     }
 
     #[test]

@@ -49,13 +49,12 @@ fn an_existing_run_is_not_overwritten_without_resume() {
 
 #[test]
 fn a_checkpoint_round_trip_is_bit_exact() {
-    assert_round_trip_is_bit_exact(tiny());
+    let _run = assert_round_trip_is_bit_exact(tiny());
 }
 
-/// pi0.5 (tiny, random weights, the test tokenizer) as the base policy:
-/// the learner trains it and its checkpoint holds every weight and adapter.
-#[test]
-fn a_pi05_base_trains_and_its_checkpoint_round_trip_is_bit_exact() {
+/// The tiny pi0.5 under LoRA (a frozen vision tower and Gemma weights) as
+/// the base policy, from `checkpoint` or random weights.
+fn pi05_tiny(checkpoint: Option<std::path::PathBuf>) -> TrainConfig {
     let mut cfg = tiny();
     let mut model = expo_pi05::Pi05Config {
         vocab_size: 480,
@@ -64,14 +63,16 @@ fn a_pi05_base_trains_and_its_checkpoint_round_trip_is_bit_exact() {
         freeze_vision: true,
         ..expo_pi05::Pi05Config::tiny()
     };
-    model.expert_lora = Some(expo_pi05::LoraConfig {
+    let lora = expo_pi05::LoraConfig {
         rank: 2,
         alpha: 2.0,
         zero_init_b: true,
-    });
+    };
+    model.vlm_lora = Some(lora.clone());
+    model.expert_lora = Some(lora);
     cfg.agent.pi05 = Some(expo_pi05::policy::Pi05PolicyConfig {
         model,
-        checkpoint: None,
+        checkpoint,
         tokenizer: Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../pi05/tests/data/tok/tiny_bpe.model"),
         norm_stats: None,
@@ -79,10 +80,97 @@ fn a_pi05_base_trains_and_its_checkpoint_round_trip_is_bit_exact() {
         image_slots: 3,
         bf16: false,
     });
-    assert_round_trip_is_bit_exact(cfg);
+    cfg
 }
 
-fn assert_round_trip_is_bit_exact(cfg0: TrainConfig) {
+/// pi0.5 (tiny, random weights, the test tokenizer) as the base policy:
+/// the learner trains it and its checkpoint holds every weight and adapter.
+#[test]
+fn a_pi05_base_trains_and_its_checkpoint_round_trip_is_bit_exact() {
+    let _run = assert_round_trip_is_bit_exact(pi05_tiny(None));
+}
+
+/// Writes a tiny pi0.5 checkpoint of freshly drawn weights for `cfg`'s
+/// base policy.
+fn write_base_checkpoint(cfg: &TrainConfig, seed: i64, path: &Path) {
+    let mut model = cfg.agent.pi05.as_ref().unwrap().model.clone();
+    model.action_horizon = cfg.agent.horizon;
+    tch::manual_seed(seed);
+    let source = expo_pi05::Pi05::new(model, tch::Device::Cpu).unwrap();
+    expo_pi05::load::save_weights(&source, path).unwrap();
+}
+
+/// From a base checkpoint, a run's checkpoint holds only what trains and
+/// names the base file by hash; it resumes bit-exact from that file and
+/// from no other.
+#[test]
+fn a_pi05_run_from_a_base_checkpoint_saves_only_what_trains_and_resumes_from_that_file_only() {
+    let base_dir = tempfile::tempdir().unwrap();
+    let base = base_dir.path().join("pi05.safetensors");
+    let cfg = pi05_tiny(Some(base.clone()));
+    {
+        let _torch = torch_lock();
+        write_base_checkpoint(&cfg, 7, &base);
+    }
+    let run = assert_round_trip_is_bit_exact(cfg.clone());
+    let ckpt = checkpoint::locate(&run.path().join("checkpoint")).unwrap();
+    let _torch = torch_lock();
+    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let layout = Layout::new(env.observation_spec(), env.action_spec());
+    let agent = ExpoFt::new(cfg.agent.clone(), layout.clone(), 1, tch::Device::Cpu).unwrap();
+    let frozen = agent.frozen_names().clone();
+    assert!(
+        frozen.iter().any(|k| k.contains("vision_tower")),
+        "{frozen:?}"
+    );
+    assert!(frozen
+        .iter()
+        .any(|k| k.contains("gemma_expert") && k.contains("q_proj")));
+    let saved: Vec<String> = Tensor::read_safetensors(ckpt.join("base.safetensors"))
+        .unwrap()
+        .into_iter()
+        .map(|(k, _)| k)
+        .collect();
+    assert!(saved.iter().all(|k| !frozen.contains(k)));
+    assert!(saved.iter().any(|k| k.contains("lora")), "{saved:?}");
+    let base_vars = agent
+        .var_stores()
+        .into_iter()
+        .find(|(n, _)| *n == "base")
+        .map(|(_, vs)| vs.variables().len());
+    assert_eq!(Some(saved.len() + frozen.len()), base_vars);
+    let state = std::fs::read_to_string(ckpt.join("state.json")).unwrap();
+    assert!(
+        state.contains("frozen_base") && state.contains("sha256"),
+        "{state}"
+    );
+    let (ckpt_bytes, base_bytes) = (
+        std::fs::metadata(ckpt.join("base.safetensors"))
+            .unwrap()
+            .len(),
+        std::fs::metadata(&base).unwrap().len(),
+    );
+    assert!(
+        ckpt_bytes < base_bytes / 2,
+        "{ckpt_bytes} of {base_bytes} bytes"
+    );
+    // Another base file under the same name: refused, by hash.
+    write_base_checkpoint(&cfg, 8, &base);
+    let mut other = ExpoFt::new(cfg.agent.clone(), layout.clone(), 1, tch::Device::Cpu).unwrap();
+    let err = checkpoint::load(&ckpt, &mut other).unwrap_err().to_string();
+    assert!(
+        err.contains("sha256") && err.contains("resume with the file"),
+        "{err}"
+    );
+    // And a base policy without a base checkpoint cannot fill the gap.
+    let mut none = ExpoFt::new(pi05_tiny(None).agent, layout, 1, tch::Device::Cpu).unwrap();
+    let err = checkpoint::load(&ckpt, &mut none).unwrap_err().to_string();
+    assert!(err.contains("no base checkpoint"), "{err}");
+}
+
+/// Trains two episodes, then checks that the checkpoint restores every
+/// weight, optimiser state and counter; returns the run directory.
+fn assert_round_trip_is_bit_exact(cfg0: TrainConfig) -> tempfile::TempDir {
     let _torch = torch_lock();
     let dir = tempfile::tempdir().unwrap();
     let mut t = Trainer::open(cfg0.clone(), dir.path(), false, false).unwrap();
@@ -114,6 +202,8 @@ fn assert_round_trip_is_bit_exact(cfg0: TrainConfig) {
     let (ca, cb) = (t.agent().counters(), fresh.counters());
     assert_eq!(ca.updates, cb.updates);
     assert_eq!(ca.rng, cb.rng);
+    drop(t);
+    dir
 }
 
 fn metric_lines(dir: &Path) -> Vec<serde_json::Value> {

@@ -35,7 +35,7 @@ pub use ensemble::{EnsembleConfig, EnsembleMlp};
 pub use error::NetsError;
 pub use flow::{FlowConfig, FlowPolicy};
 pub use mlp::{Activation, Mlp, MlpConfig};
-pub use polyak::{hard_copy, polyak_update};
+pub use polyak::{hard_copy, hard_copy_except, polyak_update, share_variables};
 pub use tanh_gaussian::{tanh_gaussian_log_prob, TanhGaussian, TanhGaussianConfig, TanhSample};
 pub use temperature::{Temperature, TemperatureConfig};
 

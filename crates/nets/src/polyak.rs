@@ -6,7 +6,7 @@
 //! touching anything, and then update the target in place under `no_grad`.
 //! Every named variable takes part, trainable or frozen.
 
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 
 use tch::{nn, Tensor};
 
@@ -88,12 +88,68 @@ pub fn polyak_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) -> 
 }
 
 /// `target <- online` for every variable, paired by name; errors as
-/// [`polyak_update`] does.
+/// [`polyak_update`] does. The two stores may live on different devices.
 pub fn hard_copy(target: &nn::VarStore, online: &nn::VarStore) -> Result<()> {
+    hard_copy_except(target, online, &BTreeSet::new())
+}
+
+/// [`hard_copy`] of every variable but those named in `skip` (frozen
+/// weights the two stores share, see [`share_variables`]).
+pub fn hard_copy_except(
+    target: &nn::VarStore,
+    online: &nn::VarStore,
+    skip: &BTreeSet<String>,
+) -> Result<()> {
     let pairs = pair(target, online)?;
     tch::no_grad(|| -> Result<()> {
-        for (_, mut t, o) in pairs {
-            t.f_copy_(&o)?;
+        for (name, mut t, o) in pairs {
+            if !skip.contains(&name) {
+                t.f_copy_(&o)?;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Makes each variable of `target` named in `names` use `source`'s tensor
+/// of that name (`source` on the target's device: one storage, no copy; on
+/// another device: one copy there), freeing what the target held. For
+/// frozen weights that several models read and none trains: once shared,
+/// they exist once per device. Shapes and kinds must agree (checked before
+/// anything changes).
+pub fn share_variables(
+    target: &nn::VarStore,
+    source: &HashMap<String, Tensor>,
+    names: &BTreeSet<String>,
+) -> Result<()> {
+    let vars = target.variables();
+    let mut pairs = Vec::with_capacity(names.len());
+    for name in names {
+        let missing = |present, absent| NetsError::MissingVariable {
+            name: name.clone(),
+            present,
+            absent,
+        };
+        let t = vars.get(name).ok_or_else(|| missing("source", "target"))?;
+        let s = source
+            .get(name)
+            .ok_or_else(|| missing("target", "source"))?;
+        if t.size() != s.size() {
+            return Err(NetsError::VariableShape {
+                name: name.clone(),
+                target: t.size(),
+                online: s.size(),
+            });
+        }
+        pairs.push((t.shallow_clone(), s));
+    }
+    tch::no_grad(|| -> Result<()> {
+        for (mut t, s) in pairs {
+            if s.device() == t.device() {
+                t.f_set_data(s)?;
+            } else {
+                t.f_set_data(&s.f_to_device(t.device())?)?;
+            }
         }
         Ok(())
     })

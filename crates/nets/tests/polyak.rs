@@ -2,7 +2,7 @@
 
 mod common;
 
-use expo_nets::{hard_copy, polyak_update, Mlp, NetsError};
+use expo_nets::{hard_copy, hard_copy_except, polyak_update, share_variables, Mlp, NetsError};
 use tch::{nn, Device, Kind, Tensor};
 
 /// Callers hold the RNG lock ([`common::seed`]).
@@ -114,4 +114,52 @@ fn mismatched_stores_are_errors_that_name_the_variable() {
     for ((n, a), (_, b)) in before.iter().zip(snapshot(&target).iter()) {
         assert!(a.equal(b), "{n}");
     }
+}
+
+#[test]
+fn shared_variables_are_one_storage_and_a_copy_except_them_leaves_them_alone() {
+    let _rng = common::seed(0);
+    let source = net(1);
+    let target = net(2);
+    let names: std::collections::BTreeSet<String> = source
+        .variables()
+        .into_keys()
+        .filter(|n| n.contains("hidden0"))
+        .collect();
+    assert_eq!(names.len(), 2);
+    share_variables(&target, &source.variables(), &names).unwrap();
+    let (s, t) = (source.variables(), target.variables());
+    for (name, tv) in &t {
+        let same = tv.data_ptr() == s[name].data_ptr();
+        assert_eq!(same, names.contains(name), "{name}");
+    }
+    // A change of a shared weight shows in both; a copy that skips the
+    // shared ones copies the rest.
+    tch::no_grad(|| {
+        for (_, mut v) in source.variables() {
+            let _ = v.g_add_(&Tensor::ones(v.size(), (Kind::Float, Device::Cpu)));
+        }
+    });
+    for name in &names {
+        assert!(t[name].equal(&s[name]));
+    }
+    let before = snapshot(&target);
+    hard_copy_except(&target, &source, &names).unwrap();
+    for (name, old) in before {
+        assert!(
+            target.variables()[&name].equal(&source.variables()[&name]),
+            "{name}"
+        );
+        if !names.contains(&name) {
+            assert!(
+                !old.equal(&target.variables()[&name]),
+                "{name} was not copied"
+            );
+        }
+    }
+    // A name the source lacks is refused before anything changes.
+    let mut bad = names.clone();
+    bad.insert("q.nope.weight".into());
+    let err = share_variables(&target, &source.variables(), &bad).unwrap_err();
+    assert!(err.to_string().contains("q.nope.weight"), "{err}");
 }

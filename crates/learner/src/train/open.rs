@@ -17,12 +17,11 @@ impl Trainer<ExpoFt> {
         progress: bool,
     ) -> Result<Self, LearnerError> {
         Self::open_with(cfg, out, resume, progress, &|cfg, layout| {
-            Ok(ExpoFt::new(
-                cfg.agent.clone(),
-                layout,
-                cfg.seed,
-                cfg.device.tch()?,
-            )?)
+            let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
+            if let Some(d) = cfg.acting_device {
+                agent.set_acting_device(d.tch()?)?;
+            }
+            Ok(agent)
         })
     }
 }

@@ -206,7 +206,7 @@ def to_videos(src, out, vcodec="libsvtav1"):
         f.pop("info", None)
         features[k] = f
     new = LeRobotDataset.create(
-        repo_id="expo-ft/videos", fps=ds.fps, features=features, root=out,
+        repo_id="expo-ft/videos", fps=int(round(ds.fps)), features=features, root=out,
         robot_type=ds.meta.robot_type, use_videos=True, vcodec=vcodec,
     )
     for e in range(ds.num_episodes):

@@ -66,6 +66,10 @@ pub struct BenchArgs {
     /// A pi0.5 checkpoint to load first (`bench pi05`; random weights time the same).
     #[arg(long)]
     pub checkpoint: Option<std::path::PathBuf>,
+    /// `bench pi05`: print the weights' sizes (frozen, trainable, what
+    /// sharing the frozen ones saves) and stop.
+    #[arg(long)]
+    pub sizes_only: bool,
 }
 
 fn bench_gym(args: &BenchArgs) -> Result<()> {
@@ -94,6 +98,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             cameras: args.cameras,
             reps: args.reps,
             checkpoint: args.checkpoint.clone(),
+            sizes_only: args.sizes_only,
         }),
     }
 }

@@ -27,6 +27,9 @@ pub struct Pi05Bench {
     pub cameras: usize,
     pub reps: usize,
     pub checkpoint: Option<std::path::PathBuf>,
+    /// Print the weights' sizes and what sharing the frozen ones saves,
+    /// then stop (no timing: the full preset's sizes on a CPU).
+    pub sizes_only: bool,
 }
 
 fn observation(cfg: &Pi05Config, b: i64, cameras: usize, dev: Device) -> Pi05Observation {
@@ -63,6 +66,46 @@ fn time_ms(dev: Device, reps: usize, mut f: impl FnMut() -> Result<()>) -> Resul
     }
     v.sort_by(|a, b| a.total_cmp(b));
     Ok(v[v.len() / 2])
+}
+
+/// Frozen and trainable weights: counts and bytes (in the kinds they are
+/// held in), and what a learner holding one online model and three acting
+/// copies (expo-ft's default) needs with the frozen weights shared, as
+/// expo-ft shares them, against a full copy each.
+fn print_sizes(model: &Pi05) {
+    let mut frozen = (0i64, 0i64);
+    let mut train = (0i64, 0i64);
+    for vs in [model.weights(), model.adapters()] {
+        for t in vs.variables().values() {
+            let n = t.numel() as i64;
+            let b = n * t.kind().elt_size_in_bytes() as i64;
+            let slot = if t.requires_grad() {
+                &mut train
+            } else {
+                &mut frozen
+            };
+            slot.0 += n;
+            slot.1 += b;
+        }
+    }
+    let mb = |b: i64| b as f64 / 1e6;
+    println!(
+        "  weights: {:.2} M frozen ({:.2} MB), {:.3} M trainable ({:.2} MB)",
+        frozen.0 as f64 / 1e6,
+        mb(frozen.1),
+        train.0 as f64 / 1e6,
+        mb(train.1)
+    );
+    let copies = 3;
+    println!(
+        "  online model + {copies} acting copies on one device: {:.2} MB with the frozen weights \
+         shared, {:.2} MB with a full copy each; a run checkpoint's base file {:.2} MB \
+         instead of {:.2} MB",
+        mb(frozen.1 + (copies + 1) * train.1),
+        mb((copies + 1) * (frozen.1 + train.1)),
+        mb(train.1),
+        mb(frozen.1 + train.1)
+    );
 }
 
 fn resident_mb() -> f64 {
@@ -137,6 +180,10 @@ pub fn bench_pi05(args: &Pi05Bench) -> Result<()> {
         tch::get_num_threads(),
         args.reps
     );
+    print_sizes(&model);
+    if args.sizes_only {
+        return Ok(());
+    }
     let obs = observation(&cfg, 1, args.cameras, dev);
     let noise = Tensor::randn([n, h, a], (Kind::Float, dev));
     let (prefix_ms, cached_ms, uncached_ms) = tch::no_grad(|| -> Result<(f64, f64, f64)> {

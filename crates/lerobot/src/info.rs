@@ -52,6 +52,9 @@ pub struct Info {
     pub data_files_size_in_mb: u64,
     #[serde(default = "default_video_mb")]
     pub video_files_size_in_mb: u64,
+    /// Frames per second; written as an integer when it is one, as LeRobot
+    /// writes it (its video encoder takes no float rate).
+    #[serde(serialize_with = "integral_as_int")]
     pub fps: f64,
     pub splits: BTreeMap<String, String>,
     pub data_path: String,
@@ -61,6 +64,14 @@ pub struct Info {
     pub features: BTreeMap<String, Feature>,
     #[serde(flatten)]
     pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+fn integral_as_int<S: serde::Serializer>(v: &f64, s: S) -> std::result::Result<S::Ok, S::Error> {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        s.serialize_i64(*v as i64)
+    } else {
+        s.serialize_f64(*v)
+    }
 }
 
 fn default_data_mb() -> u64 {
@@ -172,6 +183,12 @@ mod tests {
             info.data_file(0, 12).unwrap(),
             "data/chunk-000/file-012.parquet"
         );
+        // Written back as LeRobot writes it: an integral rate as an integer.
+        let back = serde_json::to_value(&info).unwrap();
+        assert!(back["fps"].is_i64(), "{}", back["fps"]);
+        let mut odd = info.clone();
+        odd.fps = 29.97;
+        assert_eq!(serde_json::to_value(&odd).unwrap()["fps"], 29.97);
     }
 
     #[test]

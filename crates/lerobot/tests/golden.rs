@@ -1,8 +1,11 @@
 //! A dataset written by LeRobot 0.4.4 itself (tests/data/README.md) reads
 //! back with every value it was given.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::copy_dir;
 use expo_core::{ActionSpec, CameraSpec, ObservationSpec};
 use expo_lerobot::{read, LeRobotError, Mapping};
 use serde_json::Value;
@@ -172,19 +175,6 @@ fn edited(edit: impl Fn(&mut Value)) -> tempfile::TempDir {
     edit(&mut info);
     std::fs::write(&path, info.to_string()).unwrap();
     dir
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let dest = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &dest);
-        } else {
-            std::fs::copy(&p, &dest).unwrap();
-        }
-    }
 }
 
 #[test]

@@ -4,8 +4,11 @@
 //! right frame for every row, state and action exactly
 //! (tests/data/README.md says how the data was made).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::copy_dir;
 use expo_core::{ActionSpec, CameraSpec, Image, ObservationSpec};
 use expo_lerobot::image::{decode_png, resize};
 use expo_lerobot::{read, LeRobotError, Mapping};
@@ -133,19 +136,6 @@ fn a_target_task_gets_the_video_frames_at_its_camera_size() {
                 assert_eq!((img.height, img.width), (24, 32));
                 assert_eq!(img, &resize(&sa.observation.cameras[cam], 24, 32));
             }
-        }
-    }
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let dest = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &dest);
-        } else {
-            std::fs::copy(&p, &dest).unwrap();
         }
     }
 }

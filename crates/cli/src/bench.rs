@@ -274,10 +274,7 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
         ("chunk read back", d.output),
     ] {
-        println!(
-            "    {name:<56} {ms:>8.2}  {:>5.1}%",
-            100.0 * ms / d.total().max(1e-9)
-        );
+        print_share(name, ms, d.total(), 2);
     }
     let flops = Flops::of(&agent, &agent_cfg, args.image_size);
     let peak = cpu_peak_flops(i64::from(tch::get_num_threads()));
@@ -316,12 +313,17 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         ("base steps (forward, backward, Adam)", p.base),
         ("edit + temperature steps", p.edit),
     ] {
-        println!(
-            "    {name:<56} {ms:>8.1}  {:>5.1}%",
-            100.0 * ms / p.total().max(1e-9)
-        );
+        print_share(name, ms, p.total(), 1);
     }
     Ok(())
+}
+
+/// One row of a "where the time goes" table: milliseconds and share.
+fn print_share(name: &str, ms: f64, total: f64, decimals: usize) {
+    println!(
+        "    {name:<56} {ms:>8.decimals$}  {:>5.1}%",
+        100.0 * ms / total.max(1e-9)
+    );
 }
 
 /// FLOPs of one update round and one decision, counted from the networks'

@@ -148,12 +148,10 @@ pub fn decode(path: &Path, map: &mut dyn FnMut(Image) -> Image) -> Result<Frames
     drain(&mut decoder, &mut frames)?;
     // Presentation order (the decoder emits it already; B-frames or not,
     // sorting keeps `at` correct whatever a muxer did).
-    let mut order: Vec<usize> = (0..frames.times.len()).collect();
-    order.sort_by(|&a, &b| frames.times[a].total_cmp(&frames.times[b]));
-    Ok(Frames {
-        times: order.iter().map(|&i| frames.times[i]).collect(),
-        images: order.iter().map(|&i| frames.images[i].clone()).collect(),
-    })
+    let mut pairs: Vec<(f64, Image)> = frames.times.into_iter().zip(frames.images).collect();
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (times, images) = pairs.into_iter().unzip();
+    Ok(Frames { times, images })
 }
 
 /// Without the `video` feature, video files are refused by name.

@@ -46,6 +46,16 @@ fn ids(value: &Value) -> Vec<u32> {
         .collect()
 }
 
+/// A golden case's proprio state, stored bit for bit (`state_bits`).
+fn state_of(case: &Value) -> Vec<f32> {
+    case["state_bits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| f32::from_bits(b.as_u64().unwrap() as u32))
+        .collect()
+}
+
 fn string(value: &Value) -> &str {
     value.as_str().expect("a string")
 }
@@ -210,12 +220,7 @@ fn pi05_prompts_match_openpi() {
     let mut truncated_seen = false;
     for case in cases {
         let prompt = string(&case["prompt"]);
-        let state: Vec<f32> = case["state_bits"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|b| f32::from_bits(b.as_u64().unwrap() as u32))
-            .collect();
+        let state = state_of(case);
         let max_len = case["max_len"].as_u64().unwrap() as usize;
 
         assert_eq!(
@@ -673,12 +678,7 @@ fn a_tokenizer_json_encodes_as_hugging_face_and_pads_pi05_prompts_as_lerobot() {
     assert!(cases.len() >= 10);
     for case in cases {
         let prompt = string(&case["prompt"]);
-        let state: Vec<f32> = case["state_bits"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|b| f32::from_bits(b.as_u64().unwrap() as u32))
-            .collect();
+        let state = state_of(case);
         let max_len = case["max_len"].as_u64().unwrap() as usize;
         let got = tok.tokenize_pi05(prompt, &state, max_len).unwrap();
         let want: Vec<i64> = ids(&case["input_ids"]).into_iter().map(i64::from).collect();

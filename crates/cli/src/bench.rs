@@ -111,7 +111,7 @@ fn steps_per_second(cfg: CubePickConfig, steps: usize) -> Result<f64> {
     env.reset(seed)?;
     let start = Instant::now();
     for _ in 0..steps {
-        let action = expert.act(env.state(), env.config());
+        let action = expert.act(&env);
         let t = env.step(&action)?;
         if t.terminated || t.truncated {
             seed += 1;

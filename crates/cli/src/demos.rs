@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use clap::Args;
 use expo_core::{Env, EpisodeKind, EpisodeMeta};
 use expo_replay::{EpisodeFile, EpisodeStore, StoreHeader};
-use expo_sim::{expert_episode, CubePick, ScriptedExpert};
+use expo_sim::{expert_episode, ScriptedExpert};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::Task;
@@ -20,7 +20,8 @@ const EXPERT_SEED_SALT: u64 = 0x005e_ed0f_e4be;
 pub struct CollectArgs {
     #[arg(long, value_enum, default_value = "cube-pick")]
     pub task: Task,
-    /// Task config (TOML); defaults when absent.
+    /// Task config (TOML, the task's own fields: configs/cube-pick.toml);
+    /// defaults when absent.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Number of successful demonstrations the store should hold. Existing
@@ -45,8 +46,7 @@ pub struct CollectArgs {
 }
 
 pub fn collect(args: &CollectArgs) -> Result<()> {
-    let cfg = crate::load_config(args.config.as_ref())?;
-    let mut env = CubePick::new(cfg)?;
+    let mut env = args.task.sim(args.config.as_ref())?;
     let header = StoreHeader::new(
         args.task.name(),
         env.observation_spec().clone(),
@@ -91,7 +91,7 @@ pub fn collect(args: &CollectArgs) -> Result<()> {
                 args.noise
             );
         }
-        let seed = args.seed + attempt as u64;
+        let seed = args.seed + attempt;
         let mut expert = ScriptedExpert::new(args.noise, seed ^ EXPERT_SEED_SALT)?;
         let meta = EpisodeMeta {
             id: next_id,
@@ -100,7 +100,7 @@ pub fn collect(args: &CollectArgs) -> Result<()> {
             seed,
             actor: None,
         };
-        let episode = expert_episode(&mut env, &mut expert, meta)?;
+        let episode = expert_episode(env.as_mut(), &mut expert, meta)?;
         attempts += 1;
         attempt += 1;
         if episode.success() || args.keep_failures {

@@ -8,6 +8,7 @@ mod lerobot;
 mod media;
 mod net;
 mod qbias;
+mod suite;
 mod train;
 
 use std::path::PathBuf;
@@ -30,13 +31,26 @@ struct Cli {
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Task {
     CubePick,
+    Insert,
 }
 
 impl Task {
     pub fn name(self) -> &'static str {
         match self {
             Task::CubePick => "cube-pick",
+            Task::Insert => "insert",
         }
+    }
+
+    /// The task's env from its config file (defaults when absent).
+    pub fn sim(self, config: Option<&PathBuf>) -> Result<Box<dyn expo_sim::ScriptedTask>> {
+        Ok(match (self, config) {
+            (Task::CubePick, c) => Box::new(expo_sim::CubePick::new(load_config(c)?)?),
+            (Task::Insert, Some(p)) => Box::new(expo_sim::Insert::new(
+                expo_sim::InsertConfig::from_file(p)?,
+            )?),
+            (Task::Insert, None) => Box::new(expo_sim::Insert::new(Default::default())?),
+        })
     }
 }
 
@@ -50,6 +64,9 @@ enum Command {
     Act(net::ActArgs),
     /// Evaluate a checkpoint over N trials without interventions.
     Eval(train::EvalArgs),
+    /// The comparison: tasks x methods x seeds, each cell a resumable run,
+    /// then results.md, results.csv and a figure per task.
+    Suite(suite::SuiteArgs),
     /// Redraw a run's curves.png from its metrics.jsonl and evals.jsonl.
     Plot {
         /// The run directory.
@@ -103,6 +120,7 @@ fn main() -> Result<()> {
         Command::Serve(args) => net::serve(&args),
         Command::Act(args) => net::act(&args),
         Command::Eval(args) => train::eval(&args),
+        Command::Suite(args) => suite::suite(&args),
         Command::Plot { run } => {
             expo_learner::write_curves(&run)?;
             println!("wrote {}", run.join("curves.png").display());

@@ -100,7 +100,7 @@ pub struct ActArgs {
     /// The server, `ws://host:port`.
     #[arg(long, default_value = "ws://127.0.0.1:8000")]
     pub server: String,
-    /// The task to act on (the built-in simulator).
+    /// The task to act on (a built-in simulator); the config must train on it.
     #[arg(long, value_enum, default_value_t = crate::Task::CubePick)]
     pub task: crate::Task,
     /// The server's training config (task, chunking and the simulated
@@ -159,6 +159,14 @@ impl From<DeviceArg> for DeviceKind {
 
 pub fn act(args: &ActArgs) -> Result<()> {
     let cfg = load_config(&args.config)?;
+    let task = expo_learner::task::task_name(&cfg);
+    if cfg.gym.is_none() && task != args.task.name() {
+        anyhow::bail!(
+            "--task {} but the config trains on {task}: pass the server's config \
+             (configs/train-insert.toml for insert)",
+            args.task.name()
+        );
+    }
     let mut opts = ActorOptions::new(
         &args.server,
         &args.actor,

@@ -116,6 +116,9 @@ pub struct EvalArgs {
     /// Evaluate the base policy alone (no critic, no edits).
     #[arg(long)]
     pub base_only: bool,
+    /// Also write the result as JSON here (written whole or not at all).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 pub fn eval(args: &EvalArgs) -> Result<()> {
@@ -131,12 +134,30 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
     let state = checkpoint::load(&dir, &mut agent)?;
     let out = evaluate(&mut agent, &mut *env, args.trials, args.base_only)?;
-    // Task progress is cube-pick's (read from the sim's state).
-    let progress = match cfg.gym {
-        None => format!(", mean best progress {:.2} of 4", out.mean_progress),
-        Some(_) => String::new(),
+    // Task progress, where the env is a built-in sim (read from its state).
+    let progress = match env.sim().and_then(expo_sim::scripted) {
+        Some(task) => format!(
+            ", mean best progress {:.2} of {}",
+            out.mean_progress,
+            task.progress_max()
+        ),
+        None => String::new(),
     };
     let (lo, hi) = wilson_interval(out.successes, args.trials);
+    if let Some(path) = &args.json {
+        let record = expo_learner::suite::FinalEval {
+            trials: args.trials,
+            successes: out.successes,
+            low: lo,
+            high: hi,
+            online_steps: state.online_steps,
+            wall_s: state.wall_s,
+        };
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&record)?)
+            .and_then(|_| std::fs::rename(&tmp, path))
+            .with_context(|| format!("write {}", path.display()))?;
+    }
     println!(
         "{}/{} successes (95% interval {:.1}-{:.1}%; {} policy, checkpoint at {} online steps, mean length {:.1} steps{progress})",
         out.successes,

@@ -323,3 +323,52 @@ fn demos_go_out_to_lerobot_and_back_and_a_live_run_is_not_written() {
     ]);
     assert!(!ok && text.contains("convert_dataset_v21_to_v30"), "{text}");
 }
+
+#[test]
+fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("suite");
+    let args = [
+        "suite",
+        "--tasks",
+        "insert",
+        "--methods",
+        "expo-ft,sft",
+        "--seeds",
+        "1",
+        "--budget",
+        "30",
+        "--trials",
+        "2",
+        "--jobs",
+        "2",
+        "--smoke",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let (ok, text) = expo_ft(&args);
+    assert!(ok, "{text}");
+    assert!(text.contains("2 to run"), "{text}");
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert!(rows[1].starts_with("insert,expo-ft,0,") && rows[2].starts_with("insert,sft,0,"));
+    // The SFT cell has no online phase; the EXPO-FT cell ran its budget.
+    let fields = |r: &str| r.split(',').map(String::from).collect::<Vec<_>>();
+    assert_eq!(fields(rows[2])[12], "0");
+    assert!(fields(rows[1])[12].parse::<u64>().unwrap() >= 30);
+    assert_eq!(fields(rows[1])[9], "2");
+    assert!(out.join("insert.png").is_file() && out.join("results.md").is_file());
+    // A second run finds every cell finished and runs nothing.
+    let (ok, text) = expo_ft(&args);
+    assert!(ok, "{text}");
+    assert!(text.contains("2 finished, 0 to run"), "{text}");
+    let (ok, text) = expo_ft(&[
+        "suite",
+        "--methods",
+        "hil-serl",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("not built yet"), "{text}");
+}

@@ -231,17 +231,14 @@ impl Device for ScriptedHuman {
     }
 
     fn tick(&mut self, world: &World<'_>) -> Result<DeviceInput, HilError> {
-        let env = world
-            .sim
-            .and_then(|s| s.downcast_ref::<CubePick>())
-            .ok_or_else(|| {
-                HilError::Config(
-                    "the scripted expert reads the built-in cube-pick sim's state; \
-                     pick another [actor.device] kind for this env"
-                        .into(),
-                )
-            })?;
-        Ok(match self.human.tick(env.state(), env.config()) {
+        let task = world.sim.and_then(expo_sim::scripted).ok_or_else(|| {
+            HilError::Config(
+                "the scripted expert reads a built-in sim's state (cube-pick, insert); \
+                 pick another [actor.device] kind for this env"
+                    .into(),
+            )
+        })?;
+        Ok(match self.human.tick(task) {
             Some(a) => DeviceInput {
                 engaged: true,
                 action: Some(a.0),

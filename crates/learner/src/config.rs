@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use expo_algos::expo_ft::ExpoFtConfig;
-use expo_sim::{CubePickConfig, HumanConfig};
+use expo_sim::{CubePickConfig, HumanConfig, InsertConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::actor::ActorConfig;
@@ -37,6 +37,10 @@ pub struct TrainConfig {
     /// (`[task]` is then unused).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gym: Option<crate::task::GymTask>,
+    /// Train on the built-in insert task instead of cube-pick (`[task]` is
+    /// then unused; configs/train-insert.toml is its preset).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub insert: Option<InsertConfig>,
 }
 
 /// A tensor device: `"cpu"`, `"cuda"` (device 0) or `"cuda:N"`.
@@ -215,21 +219,34 @@ impl TrainConfig {
     /// per episode of 2 minibatches of 4, nets of width 16 or less.
     pub fn tiny() -> Self {
         let mut cfg = Self::default();
+        cfg.make_tiny();
+        cfg
+    }
+
+    /// Shrinks this config to [`TrainConfig::tiny`]'s sizes, keeping its
+    /// task (`expo-ft suite --smoke`).
+    pub fn make_tiny(&mut self) {
+        let cfg = self;
         cfg.task.image_size = 16;
         cfg.task.time_limit = 24;
+        if let Some(insert) = &mut cfg.insert {
+            insert.image_size = 16;
+            insert.time_limit = 24;
+        }
         cfg.demos.episodes = 2;
         cfg.sft.steps = 3;
-        cfg.online.steps = 200;
+        cfg.online.steps = cfg.online.steps.min(200);
         cfg.online.schedule = Schedule::PerEpisode { rounds: 1 };
         cfg.online.updates_after_episodes = 0;
         cfg.eval.trials = 1;
         cfg.eval.every = 40;
         let a = &mut cfg.agent;
         a.horizon = 4;
-        a.replan = 4;
+        a.replan = a.replan.min(4);
         a.num_samples = 2;
         a.utd = 2;
         a.batch_size = 4;
+        a.base_steps = a.base_steps.min(8);
         a.flow_steps = 2;
         a.critic.members = 2;
         a.critic.hidden = vec![16];
@@ -240,7 +257,6 @@ impl TrainConfig {
         a.base.horizon = 4;
         a.base.hidden = vec![16];
         a.base.encoder = a.critic_encoder.clone();
-        cfg
     }
 
     pub fn from_file(path: &Path) -> Result<Self, LearnerError> {
@@ -268,6 +284,16 @@ impl TrainConfig {
         self.task
             .validate()
             .map_err(|e| LearnerError::Config(format!("task: {e}")))?;
+        if let Some(insert) = &self.insert {
+            insert
+                .validate()
+                .map_err(|e| LearnerError::Config(format!("insert: {e}")))?;
+        }
+        if self.insert.is_some() && self.gym.is_some() {
+            return Err(LearnerError::Config(
+                "[insert] and [gym] each choose the task: give one of them".into(),
+            ));
+        }
         self.human
             .validate()
             .map_err(|e| LearnerError::Config(format!("human: {e}")))?;
@@ -375,6 +401,24 @@ mod tests {
             );
             assert_eq!(cfg.agent, TrainConfig::default().agent, "{name}");
         }
+    }
+
+    #[test]
+    fn the_insert_preset_is_the_papers_flower_insert_row() {
+        let cfg =
+            TrainConfig::from_toml(include_str!("../../../configs/train-insert.toml")).unwrap();
+        let insert = cfg.insert.as_ref().expect("an [insert] task");
+        assert_eq!(insert, &expo_sim::InsertConfig::default());
+        assert_eq!(cfg.agent.edit_scale, 0.05);
+        assert_eq!(cfg.agent.replan, 4);
+        assert_eq!(cfg.online.schedule, Schedule::PerEpisode { rounds: 1 });
+        assert_eq!(cfg.online.steps, 8000);
+        assert_eq!(crate::task::task_name(&cfg), "insert");
+        let mut both =
+            TrainConfig::from_toml(include_str!("../../../configs/robot-franka.toml")).unwrap();
+        both.insert = cfg.insert.clone();
+        let err = both.validate().unwrap_err().to_string();
+        assert!(err.contains("[insert] and [gym]"), "{err}");
     }
 
     #[test]

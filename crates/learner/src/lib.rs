@@ -8,6 +8,7 @@ pub mod plot;
 pub mod sampling;
 pub mod state;
 pub mod streams;
+pub mod suite;
 pub mod task;
 pub mod tensorboard;
 pub mod train;

@@ -10,7 +10,7 @@ use expo_core::{
     StepRecord, Transition,
 };
 use expo_gym::{GymConfig, GymEnv};
-use expo_sim::CubePick;
+use expo_sim::{CubePick, Insert, ScriptedTask};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -250,10 +250,23 @@ pub fn shared_gym_env(cfg: &TrainConfig) -> Result<Option<SharedEnv>, LearnerErr
     Ok(Some(SharedEnv::new(Normalized::new(Box::new(env)))))
 }
 
-/// The run's env: cube-pick, or the bridged gymnasium env (normalised).
+/// The run's built-in simulated task (cube-pick or insert); `None` for a
+/// gymnasium task.
+pub fn make_sim(cfg: &TrainConfig) -> Result<Option<Box<dyn ScriptedTask + Send>>, LearnerError> {
+    Ok(match (&cfg.gym, &cfg.insert) {
+        (Some(_), _) => None,
+        (None, Some(insert)) => Some(Box::new(Insert::new(insert.clone())?)),
+        (None, None) => Some(Box::new(CubePick::new(cfg.task.clone())?)),
+    })
+}
+
+/// The run's env: a built-in task, or the bridged gymnasium env (normalised).
 pub fn make_env(cfg: &TrainConfig) -> Result<BoxEnv, LearnerError> {
     Ok(match &cfg.gym {
-        None => Box::new(CubePick::new(cfg.task.clone())?),
+        None => match &cfg.insert {
+            Some(insert) => Box::new(Insert::new(insert.clone())?),
+            None => Box::new(CubePick::new(cfg.task.clone())?),
+        },
         Some(g) => {
             let env = GymEnv::spawn(&g.bridge)
                 .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?;
@@ -264,9 +277,10 @@ pub fn make_env(cfg: &TrainConfig) -> Result<BoxEnv, LearnerError> {
 
 /// The task's name in the replay's header and episode metadata.
 pub fn task_name(cfg: &TrainConfig) -> String {
-    match &cfg.gym {
-        None => "cube-pick".into(),
-        Some(g) => g.bridge.env_id.clone(),
+    match (&cfg.gym, &cfg.insert) {
+        (Some(g), _) => g.bridge.env_id.clone(),
+        (None, Some(_)) => "insert".into(),
+        (None, None) => "cube-pick".into(),
     }
 }
 

@@ -179,7 +179,7 @@ fn assert_round_trip_is_bit_exact(cfg0: TrainConfig) -> tempfile::TempDir {
     let ckpt = checkpoint::locate(&dir.path().join("checkpoint")).unwrap();
     let cfg = checkpoint::load_config(&ckpt).unwrap();
     assert_eq!(cfg, cfg0);
-    let env = CubePick::new(cfg.task.clone()).unwrap();
+    let env = expo_learner::task::make_env(&cfg).unwrap();
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     // Another seed: every weight differs until the checkpoint is loaded.
     let mut fresh = ExpoFt::new(cfg.agent.clone(), layout, 99, tch::Device::Cpu).unwrap();
@@ -531,6 +531,42 @@ fn the_learner_trains_on_a_gymnasium_env_through_the_bridge() {
             .to_string(),
     };
     assert!(err.contains("demos.lerobot"), "{err}");
+}
+
+/// The tiny run on the insert task: the same small nets and schedule.
+fn insert_tiny() -> TrainConfig {
+    let mut cfg = tiny();
+    cfg.insert = Some(expo_sim::InsertConfig {
+        image_size: 16,
+        time_limit: 24,
+        ..expo_sim::InsertConfig::default()
+    });
+    cfg
+}
+
+#[test]
+fn the_insert_task_trains_with_its_own_expert_and_human_and_resumes_bit_exactly() {
+    let dir = assert_round_trip_is_bit_exact(insert_tiny());
+    let _torch = torch_lock();
+    let mut cfg = insert_tiny();
+    cfg.human.watch = expo_sim::Watch::Always;
+    cfg.human.patience = 2;
+    let mut t = Trainer::open(cfg, dir.path(), true, false).unwrap();
+    t.run(Limits { episodes: Some(6) }).unwrap();
+    let buffer = t.buffer();
+    let episodes = buffer.episodes();
+    assert!(episodes.iter().all(|e| e.meta.task == "insert"));
+    assert!(episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .all(|s| s.action.as_slice().len() == 4 && s.observation.proprio.len() == 4));
+    let demos = demonstrations(&t);
+    assert!(!demos.is_empty() && demos.iter().all(|e| e.success()));
+    // The watching human (the insert expert) stepped in on a stalled policy.
+    assert!(
+        t.recent_outcomes().human_steps > 0,
+        "no human step on insert"
+    );
 }
 
 #[test]

@@ -68,9 +68,10 @@ impl ServeOptions {
 /// What actor and server must agree on: the task (cameras, image size,
 /// dynamics) and the chunking. Hex of a CRC-32 over their TOML.
 pub fn fingerprint(cfg: &TrainConfig) -> String {
-    let task = match &cfg.gym {
-        None => toml_of(&cfg.task),
-        Some(g) => toml_of(&g.bridge),
+    let task = match (&cfg.gym, &cfg.insert) {
+        (Some(g), _) => toml_of(&g.bridge),
+        (None, Some(insert)) => toml_of(insert),
+        (None, None) => toml_of(&cfg.task),
     };
     let chunk = format!("horizon={} replan={}", cfg.agent.horizon, cfg.agent.replan);
     format!(

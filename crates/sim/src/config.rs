@@ -53,6 +53,31 @@ pub struct CubePickConfig {
     pub max_grip_speed: f32,
     /// Success: the fingertips must rise above this height, metres.
     pub lift_height: f32,
+    /// Where the fixed side camera stands and looks.
+    pub side_camera: SideCamera,
+}
+
+/// The fixed side camera: a pinhole at `eye` looking at `target` (z up),
+/// `fov_deg` vertical field of view. Both images are square.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SideCamera {
+    /// Camera position, metres (table frame: plate centre at the origin).
+    pub eye: [f32; 3],
+    /// The point it looks at, metres.
+    pub target: [f32; 3],
+    /// Vertical field of view, degrees (5..=120).
+    pub fov_deg: f32,
+}
+
+impl Default for SideCamera {
+    fn default() -> Self {
+        Self {
+            eye: [0.36, -0.48, 0.42],
+            target: [0.0, 0.0, 0.05],
+            fov_deg: 44.0,
+        }
+    }
 }
 
 impl Default for CubePickConfig {
@@ -71,6 +96,7 @@ impl Default for CubePickConfig {
             max_yaw_rate: 1.5,
             max_grip_speed: 0.2,
             lift_height: 0.06,
+            side_camera: SideCamera::default(),
         }
     }
 }
@@ -151,6 +177,7 @@ impl CubePickConfig {
                 self.max_opening, self.cube_size
             ));
         }
+        validate_side_camera(&self.side_camera)?;
         if self.workspace_half > 0.2 {
             return bad(format!(
                 "workspace_half ({}) must be <= 0.2 m (the table's plate)",
@@ -161,9 +188,39 @@ impl CubePickConfig {
     }
 }
 
+/// A side camera must be finite, look somewhere other than straight down
+/// or up (z is its up), and have a field of view in 5..=120 degrees.
+pub fn validate_side_camera(cam: &SideCamera) -> Result<(), ConfigError> {
+    let finite = cam.eye.iter().chain(&cam.target).all(|v| v.is_finite());
+    let dir: Vec<f32> = (0..3).map(|i| cam.target[i] - cam.eye[i]).collect();
+    let horizontal = dir[0].hypot(dir[1]);
+    if !(finite && (5.0..=120.0).contains(&cam.fov_deg) && horizontal > 1e-3) {
+        return Err(ConfigError::Invalid(format!(
+            "side_camera needs finite eye and target, not straight above or below each \
+             other, and fov_deg in 5..=120; got {cam:?}"
+        )));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_side_camera_that_looks_straight_down_or_has_no_view_is_refused() {
+        for cam in [
+            "[side_camera]\neye = [0.0, 0.0, 0.5]\ntarget = [0.0, 0.0, 0.0]",
+            "[side_camera]\nfov_deg = 0.0",
+            "[side_camera]\nfov_deg = nan",
+        ] {
+            let err = CubePickConfig::from_toml(cam).unwrap_err().to_string();
+            assert!(err.contains("side_camera"), "{cam}: {err}");
+        }
+        let moved = CubePickConfig::from_toml("[side_camera]\nfov_deg = 30.0").unwrap();
+        assert_eq!(moved.side_camera.fov_deg, 30.0);
+        assert_eq!(moved.side_camera.eye, SideCamera::default().eye);
+    }
 
     #[test]
     fn defaults_are_valid_and_partial_toml_overrides() {

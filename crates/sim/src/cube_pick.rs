@@ -26,8 +26,10 @@ use rapier3d::parry::query;
 use rapier3d::parry::shape::Cuboid;
 use rapier3d::prelude::*;
 
-use crate::config::{ConfigError, CubePickConfig};
+use crate::config::{ConfigError, CubePickConfig, SideCamera};
+use crate::expert::{CubePickExpert, Phase};
 use crate::render::{self, BoxPrim, Camera, Scene, Table};
+use crate::task::{ExpertPlan, ScriptedTask};
 
 /// Half extents of the palm (x: finger width direction, y: closing direction).
 pub const PALM_HALF: Vec3 = Vec3::new(0.02, 0.055, 0.015);
@@ -230,7 +232,7 @@ impl CubePick {
         let s = &self.state;
         let mut cameras = BTreeMap::new();
         if self.cfg.render {
-            let (side, wrist) = render_cameras(s, self.cfg.image_size);
+            let (side, wrist) = render_cameras(s, self.cfg.image_size, &self.cfg.side_camera);
             cameras.insert("side".to_string(), side);
             cameras.insert("wrist".to_string(), wrist);
         }
@@ -414,6 +416,44 @@ impl Env for CubePick {
     }
 }
 
+impl ScriptedTask for CubePick {
+    fn expert_plan(&self) -> ExpertPlan {
+        let (phase, action) = CubePickExpert::plan(&self.state, &self.cfg);
+        ExpertPlan {
+            action: action.to_vec(),
+            on_track: matches!(phase, Phase::Descend | Phase::Close | Phase::Lift),
+        }
+    }
+
+    fn progress(&self) -> f32 {
+        progress(&self.state, &self.cfg)
+    }
+
+    fn progress_max(&self) -> f32 {
+        4.0
+    }
+
+    /// Held and lifted `share` of the lift height (progress is 3 + the lifted
+    /// share once held).
+    fn secured(&self, share: f32) -> bool {
+        self.state.grasped && self.progress() >= 3.0 + share
+    }
+}
+
+/// How far along the task is, from the privileged state: 0 far away, 1 above
+/// the cube, 2 down at grasp height, 3 holding, 4 lifted.
+pub fn progress(s: &CubePickState, cfg: &CubePickConfig) -> f32 {
+    if s.grasped {
+        return 3.0 + (s.tcp.z / cfg.lift_height).clamp(0.0, 1.0);
+    }
+    let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
+    let mut p = 1.0 - (dist / 0.2).clamp(0.0, 1.0);
+    if dist < 0.012 {
+        p += 1.0 - ((s.tcp.z - 0.008) / 0.08).clamp(0.0, 1.0);
+    }
+    p
+}
+
 fn build_world(cfg: &CubePickConfig, s: &CubePickState) -> (PhysicsWorld, Bodies) {
     let mut world = PhysicsWorld::new();
     world.gravity = Vec3::new(0.0, 0.0, -9.81);
@@ -456,22 +496,38 @@ fn build_world(cfg: &CubePickConfig, s: &CubePickState) -> (PhysicsWorld, Bodies
 
 /// The scene as the renderer sees it.
 pub fn scene_of(s: &CubePickState) -> Scene {
+    let mut boxes = vec![BoxPrim {
+        center: s.cube_pos,
+        rotation: s.cube_rot,
+        half: Vec3::splat(s.cube_half),
+        color: CUBE_COLOR,
+    }];
+    boxes.extend(gripper_boxes(s.tcp, s.yaw, s.opening));
+    scene_with(boxes)
+}
+
+/// The gripper as drawn: palm, the arm above it (drawn, not simulated) and
+/// the two fingers at `opening`, fingertips at `tcp`.
+pub fn gripper_boxes(tcp: Vec3, yaw: f32, opening: f32) -> Vec<BoxPrim> {
+    let s = CubePickState {
+        tcp,
+        yaw,
+        opening,
+        cube_pos: Vec3::ZERO,
+        cube_rot: Quat::IDENTITY,
+        cube_half: 0.0,
+        stalled: false,
+        grasped: false,
+    };
     let r = s.gripper_rotation();
     let palm = s.palm_center();
     let mut boxes = vec![
-        BoxPrim {
-            center: s.cube_pos,
-            rotation: s.cube_rot,
-            half: Vec3::splat(s.cube_half),
-            color: CUBE_COLOR,
-        },
         BoxPrim {
             center: palm,
             rotation: r,
             half: PALM_HALF,
             color: PALM_COLOR,
         },
-        // The arm above the wrist: drawn, not simulated.
         BoxPrim {
             center: palm + Vec3::Z * (PALM_HALF.z + 0.2),
             rotation: r,
@@ -479,7 +535,7 @@ pub fn scene_of(s: &CubePickState) -> Scene {
             color: ARM_COLOR,
         },
     ];
-    for c in s.finger_centers(s.opening) {
+    for c in s.finger_centers(opening) {
         boxes.push(BoxPrim {
             center: c,
             rotation: r,
@@ -487,28 +543,39 @@ pub fn scene_of(s: &CubePickState) -> Scene {
             color: FINGER_COLOR,
         });
     }
+    boxes
+}
+
+/// `boxes` on the table with the plate, under the tasks' one light.
+pub fn scene_with(boxes: Vec<BoxPrim>) -> Scene {
     Scene {
         table: Table::default(),
         boxes,
+        spheres: Vec::new(),
         light: Vec3::new(0.35, -0.45, 1.0).normalize(),
         ambient: 0.35,
     }
 }
 
-/// The fixed side camera, looking at the plate from the front right.
-pub fn side_camera() -> Camera {
+/// The fixed side camera, by default looking at the plate from the front right.
+pub fn side_camera(cam: &SideCamera) -> Camera {
     Camera::look_at(
-        Vec3::new(0.36, -0.48, 0.42),
-        Vec3::new(0.0, 0.0, 0.05),
+        Vec3::from_array(cam.eye),
+        Vec3::from_array(cam.target),
         Vec3::Z,
-        44.0,
+        cam.fov_deg,
     )
 }
 
 /// The wrist camera: on the palm's front face, looking down between the fingers.
 pub fn wrist_camera(s: &CubePickState) -> Camera {
-    let r = s.gripper_rotation();
-    let eye = s.tcp + r * Vec3::new(0.05, 0.0, FINGER_LEN + 0.01);
+    wrist_camera_at(s.tcp, s.yaw)
+}
+
+/// The wrist camera of a gripper with its fingertips at `tcp`, turned `yaw`.
+pub fn wrist_camera_at(tcp: Vec3, yaw: f32) -> Camera {
+    let r = Quat::from_rotation_z(yaw);
+    let eye = tcp + r * Vec3::new(0.05, 0.0, FINGER_LEN + 0.01);
     Camera {
         eye,
         forward: r * Vec3::new(-0.55, 0.0, -1.0).normalize(),
@@ -518,10 +585,10 @@ pub fn wrist_camera(s: &CubePickState) -> Camera {
 }
 
 /// Renders (side, wrist) images of a state.
-pub fn render_cameras(s: &CubePickState, size: u32) -> (Image, Image) {
+pub fn render_cameras(s: &CubePickState, size: u32, side: &SideCamera) -> (Image, Image) {
     let scene = scene_of(s);
     (
-        render::render(&scene, &side_camera(), size, size),
+        render::render(&scene, &side_camera(side), size, size),
         render::render(&scene, &wrist_camera(s), size, size),
     )
 }

@@ -1,16 +1,12 @@
 //! The scripted cube-pick expert. It reads privileged state and decides from
 //! that state alone (no memory), so it can take over at any tick: it records
-//! demonstrations and will play the human who intervenes in simulation.
+//! demonstrations and plays the human who intervenes in simulation (through
+//! [`crate::ScriptedTask`]).
 
 use std::f32::consts::FRAC_PI_2;
 
-use expo_core::{Action, Env, EnvError, Episode, EpisodeMeta, Source, StepRecord};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
-
-use crate::config::{ConfigError, CubePickConfig};
-use crate::cube_pick::{wrap_quarter, CubePick, CubePickState};
+use crate::config::CubePickConfig;
+use crate::cube_pick::{wrap_quarter, CubePickState};
 
 /// Fingertip height while hovering above the cube before descending.
 const HOVER_Z: f32 = 0.085;
@@ -32,27 +28,10 @@ pub enum Phase {
     Retry,
 }
 
-pub struct ScriptedExpert {
-    /// Gaussian noise added to every action dimension, in action units
-    /// (actions are clamped to [-1, 1] afterwards).
-    noise: Normal<f32>,
-    rng: ChaCha8Rng,
-}
+/// The cube-pick expert's decisions.
+pub struct CubePickExpert;
 
-impl ScriptedExpert {
-    /// An expert whose actions carry Gaussian noise of `noise_std` (>= 0).
-    pub fn new(noise_std: f32, seed: u64) -> Result<Self, ConfigError> {
-        let noise = Normal::new(0.0, noise_std).map_err(|_| {
-            ConfigError::Invalid(format!(
-                "expert noise_std must be a finite number >= 0, got {noise_std}"
-            ))
-        })?;
-        Ok(Self {
-            noise,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        })
-    }
-
+impl CubePickExpert {
     /// The noise-free decision: the phase and the action.
     pub fn plan(s: &CubePickState, cfg: &CubePickConfig) -> (Phase, [f32; 5]) {
         let speed = |err: f32| (err * GAIN_POS / cfg.max_speed).clamp(-1.0, 1.0);
@@ -100,49 +79,6 @@ impl ScriptedExpert {
             );
         }
         (Phase::Close, [speed(dx), speed(dy), 0.0, yaw_cmd, -1.0])
-    }
-
-    /// A noisy action for the current state.
-    pub fn act(&mut self, s: &CubePickState, cfg: &CubePickConfig) -> Action {
-        let (_, clean) = Self::plan(s, cfg);
-        let values = clean
-            .iter()
-            .map(|v| (v + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
-            .collect();
-        Action::new(values)
-    }
-}
-
-/// Runs one episode of the expert from `env.reset(meta.seed)`, recording
-/// every step with [`Source::Demonstration`].
-pub fn expert_episode(
-    env: &mut CubePick,
-    expert: &mut ScriptedExpert,
-    meta: EpisodeMeta,
-) -> Result<Episode, EnvError> {
-    let mut observation = env.reset(meta.seed)?;
-    let mut steps = Vec::new();
-    loop {
-        let action = expert.act(env.state(), env.config());
-        let t = env.step(&action)?;
-        let done = t.terminated || t.truncated;
-        steps.push(StepRecord {
-            observation,
-            action,
-            source: Source::Demonstration,
-            reward: t.reward,
-            terminated: t.terminated,
-            truncated: t.truncated,
-            success: t.success,
-        });
-        observation = t.observation;
-        if done {
-            return Ok(Episode {
-                meta,
-                steps,
-                final_observation: observation,
-            });
-        }
     }
 }
 

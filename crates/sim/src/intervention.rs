@@ -21,9 +21,8 @@ use expo_core::Action;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, CubePickConfig};
-use crate::cube_pick::CubePickState;
-use crate::expert::{Phase, ScriptedExpert};
+use crate::config::ConfigError;
+use crate::task::{ScriptedExpert, ScriptedTask};
 
 /// Where the simulated human lets go of the robot.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -186,20 +185,6 @@ impl HumanConfig {
     }
 }
 
-/// How far along the task is, from the privileged state: 0 far away, 1 above
-/// the cube, 2 down at grasp height, 3 holding, 4 lifted.
-pub fn progress(s: &CubePickState, cfg: &CubePickConfig) -> f32 {
-    if s.grasped {
-        return 3.0 + (s.tcp.z / cfg.lift_height).clamp(0.0, 1.0);
-    }
-    let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
-    let mut p = 1.0 - (dist / 0.2).clamp(0.0, 1.0);
-    if dist < 0.012 {
-        p += 1.0 - ((s.tcp.z - 0.008) / 0.08).clamp(0.0, 1.0);
-    }
-    p
-}
-
 /// Progress must rise by this much to count.
 const PROGRESS_EPS: f32 = 0.02;
 
@@ -255,11 +240,11 @@ impl SimulatedHuman {
 
     /// Called every tick before the policy's action is executed: `Some` is the
     /// human's action, which overrides the policy's for this tick.
-    pub fn tick(&mut self, s: &CubePickState, cfg: &CubePickConfig) -> Option<Action> {
+    pub fn tick(&mut self, task: &dyn ScriptedTask) -> Option<Action> {
         if !self.watching {
             return None;
         }
-        let p = progress(s, cfg);
+        let p = task.progress();
         if p > self.best + PROGRESS_EPS {
             self.best = p;
             self.stale = 0;
@@ -267,7 +252,7 @@ impl SimulatedHuman {
             self.stale += 1;
         }
         if self.engaged {
-            if self.engaged_ticks >= self.cfg.min_takeover && self.can_hand_back(s, cfg, p) {
+            if self.engaged_ticks >= self.cfg.min_takeover && self.can_hand_back(task) {
                 self.engaged = false;
                 self.stale = 0;
                 self.best = p;
@@ -282,7 +267,7 @@ impl SimulatedHuman {
             return None;
         }
         self.engaged_ticks += 1;
-        Some(self.expert.act(s, cfg))
+        Some(self.expert.act(task))
     }
 
     /// Where the human lets go (see [`HandBack`]).
@@ -290,16 +275,13 @@ impl SimulatedHuman {
         self.cfg.hand_back
     }
 
-    /// Whether the robot is where the human lets go: on track above the
-    /// cube, or holding it lifted `hand_back_lift` of the way (progress is
-    /// 3 + the lifted share once held).
-    fn can_hand_back(&self, s: &CubePickState, cfg: &CubePickConfig, progress: f32) -> bool {
+    /// Whether the robot is where the human lets go: on track (above the
+    /// cube, descending), or past the hard part (holding the cube lifted
+    /// `hand_back_lift` of the way).
+    fn can_hand_back(&self, task: &dyn ScriptedTask) -> bool {
         match self.hand_back() {
-            HandBack::OnTrack => {
-                let (phase, _) = ScriptedExpert::plan(s, cfg);
-                matches!(phase, Phase::Descend | Phase::Close | Phase::Lift)
-            }
-            HandBack::Lifted => s.grasped && progress >= 3.0 + self.cfg.hand_back_lift,
+            HandBack::OnTrack => task.expert_plan().on_track,
+            HandBack::Lifted => task.secured(self.cfg.hand_back_lift),
         }
     }
 }
@@ -311,7 +293,8 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-    use crate::cube_pick::CubePick;
+    use crate::cube_pick::{progress, CubePick};
+    use crate::CubePickConfig;
 
     fn cfg() -> CubePickConfig {
         CubePickConfig {
@@ -349,7 +332,7 @@ mod tests {
         let mut was_human = false;
         for t in 0..100 {
             let p = progress(env.state(), env.config());
-            let action = human.tick(env.state(), env.config());
+            let action = human.tick(&*env);
             if action.is_some() != was_human {
                 switches.push((t, p, env.state().grasped));
                 was_human = action.is_some();
@@ -504,7 +487,7 @@ mod tests {
         human.begin_episode(&ctx, &mut rng);
         assert!(!human.watching());
         for _ in 0..40 {
-            assert!(human.tick(env.state(), env.config()).is_none());
+            assert!(human.tick(&env).is_none());
             env.step(&Action::zeros(5)).unwrap();
         }
     }

@@ -6,13 +6,19 @@
 pub mod config;
 pub mod cube_pick;
 pub mod expert;
+pub mod insert;
 pub mod intervention;
+pub mod pool_shot;
 pub mod render;
+pub mod task;
 
-pub use config::{ConfigError, CubePickConfig};
+pub use config::{ConfigError, CubePickConfig, SideCamera};
 pub use cube_pick::{is_success, CubePick, CubePickState, SuccessInputs};
-pub use expert::{expert_episode, Phase, ScriptedExpert};
+pub use expert::{CubePickExpert, Phase};
+pub use insert::{Insert, InsertConfig, InsertState};
 pub use intervention::{HandBack, HumanConfig, HumanContext, HumanMode, SimulatedHuman, Watch};
+pub use pool_shot::{pool_success, PoolShot, PoolShotConfig, PoolState};
+pub use task::{expert_episode, scripted, ExpertPlan, ScriptedExpert, ScriptedTask};
 
 /// Names of the built-in tasks, for the CLI.
-pub const TASKS: &[&str] = &["cube-pick"];
+pub const TASKS: &[&str] = &["cube-pick", "insert"];

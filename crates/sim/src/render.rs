@@ -39,10 +39,19 @@ impl Default for Table {
     }
 }
 
+/// A sphere.
+#[derive(Clone, Copy, Debug)]
+pub struct SpherePrim {
+    pub center: Vec3,
+    pub radius: f32,
+    pub color: Vec3,
+}
+
 #[derive(Clone, Debug)]
 pub struct Scene {
     pub table: Table,
     pub boxes: Vec<BoxPrim>,
+    pub spheres: Vec<SpherePrim>,
     /// Unit vector pointing towards the light.
     pub light: Vec3,
     pub ambient: f32,
@@ -131,6 +140,17 @@ fn trace(scene: &Scene, origin: Vec3, dir: Vec3) -> Option<Hit> {
             }
         }
     }
+    for sp in &scene.spheres {
+        if let Some(t) = ray_sphere(origin, dir, sp) {
+            if best.as_ref().is_none_or(|h| t < h.t) {
+                best = Some(Hit {
+                    t,
+                    normal: (origin + dir * t - sp.center).normalize(),
+                    color: sp.color,
+                });
+            }
+        }
+    }
     if let Some((t, color)) = ray_table(&scene.table, origin, dir) {
         if best.as_ref().is_none_or(|h| t < h.t) {
             best = Some(Hit {
@@ -148,6 +168,27 @@ fn occluded(scene: &Scene, origin: Vec3, dir: Vec3) -> bool {
         .boxes
         .iter()
         .any(|b| ray_box(origin, dir, b).is_some())
+        || scene
+            .spheres
+            .iter()
+            .any(|sp| ray_sphere(origin, dir, sp).is_some())
+}
+
+/// Nearest positive hit of a ray (unit `dir`) with a sphere; a ray starting
+/// inside it does not hit it.
+fn ray_sphere(origin: Vec3, dir: Vec3, sp: &SpherePrim) -> Option<f32> {
+    let o = origin - sp.center;
+    let b = o.dot(dir);
+    let c = o.length_squared() - sp.radius * sp.radius;
+    if c <= 0.0 {
+        return None;
+    }
+    let disc = b * b - c;
+    if disc < 0.0 {
+        return None;
+    }
+    let t = -b - disc.sqrt();
+    (t > 0.0).then_some(t)
 }
 
 /// Nearest positive hit of a ray with an oriented box: `(t, world normal)`.
@@ -238,6 +279,20 @@ mod tests {
     }
 
     #[test]
+    fn rays_hit_a_sphere_at_its_surface_or_miss_it() {
+        let sp = SpherePrim {
+            center: Vec3::new(0.0, 0.0, 1.0),
+            radius: 0.5,
+            color: Vec3::ONE,
+        };
+        let t = ray_sphere(Vec3::new(0.0, 0.0, 3.0), -Vec3::Z, &sp).unwrap();
+        assert!((t - 1.5).abs() < 1e-5, "{t}");
+        assert!(ray_sphere(Vec3::new(0.6, 0.0, 3.0), -Vec3::Z, &sp).is_none());
+        assert!(ray_sphere(Vec3::new(0.0, 0.0, 3.0), Vec3::Z, &sp).is_none());
+        assert!(ray_sphere(Vec3::new(0.0, 0.0, 1.0), Vec3::Z, &sp).is_none());
+    }
+
+    #[test]
     fn shadowed_table_is_darker_than_lit_table() {
         let scene = Scene {
             table: Table::default(),
@@ -247,6 +302,7 @@ mod tests {
                 half: Vec3::new(0.05, 0.05, 0.01),
                 color: Vec3::ONE,
             }],
+            spheres: vec![],
             light: Vec3::Z,
             ambient: 0.3,
         };

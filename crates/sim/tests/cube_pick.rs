@@ -17,7 +17,7 @@ fn expert_run(env: &mut CubePick, seed: u64, noise: f32) -> (bool, usize) {
     let mut expert = ScriptedExpert::new(noise, seed + 17).unwrap();
     let mut steps = 0;
     loop {
-        let a = expert.act(env.state(), env.config());
+        let a = expert.act(&*env);
         let t = env.step(&a).unwrap();
         steps += 1;
         if t.terminated || t.truncated {
@@ -34,7 +34,7 @@ fn same_seed_gives_identical_bytes_and_rewards() {
         let mut out = vec![env.reset(seed).unwrap()];
         let mut rewards = Vec::new();
         for _ in 0..40 {
-            let a = expert.act(env.state(), env.config());
+            let a = expert.act(&env);
             let t = env.step(&a).unwrap();
             out.push(t.observation);
             rewards.push(t.reward);

@@ -14,6 +14,7 @@ use std::path::PathBuf;
 
 use expo_core::Image;
 use expo_sim::cube_pick::{render_cameras, CubePickState};
+use expo_sim::SideCamera;
 use rapier3d::glamx::{Quat, Vec3};
 
 fn state() -> CubePickState {
@@ -85,7 +86,7 @@ fn check(name: &str, img: &Image) {
 
 #[test]
 fn side_and_wrist_cameras_match_golden_images() {
-    let (side, wrist) = render_cameras(&state(), 64);
+    let (side, wrist) = render_cameras(&state(), 64, &SideCamera::default());
     check("side", &side);
     check("wrist", &wrist);
     // The two views are different pictures of one scene.
@@ -97,7 +98,7 @@ fn the_cube_is_red_in_the_wrist_view_centre_when_below_it() {
     // Gripper straight above the cube: the wrist camera looks down at it.
     let mut s = state();
     s.tcp = Vec3::new(s.cube_pos.x, s.cube_pos.y, 0.06);
-    let (_, wrist) = render_cameras(&s, 64);
+    let (_, wrist) = render_cameras(&s, 64, &SideCamera::default());
     let reddish = (24..40)
         .flat_map(|y| (24..40).map(move |x| (y, x)))
         .filter(|&(y, x)| {

@@ -44,8 +44,8 @@ pub fn evaluate(
                 steps += 1;
                 obs = t.observation;
                 // Task progress where the env is the built-in sim (0 elsewhere).
-                if let Some(sim) = env.sim().and_then(|s| s.downcast_ref::<CubePick>()) {
-                    best = best.max(expo_sim::intervention::progress(sim.state(), sim.config()));
+                if let Some(task) = env.sim().and_then(expo_sim::scripted) {
+                    best = best.max(task.progress());
                 }
                 if t.terminated || t.truncated {
                     successes += usize::from(t.success);

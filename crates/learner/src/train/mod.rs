@@ -26,9 +26,9 @@ use expo_core::{
 use expo_replay::{
     EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, ReplayBuffer, SampleFrom, StoreHeader,
 };
-use expo_sim::{expert_episode, CubePick, ScriptedExpert};
+use expo_sim::{expert_episode, ScriptedExpert, ScriptedTask};
 
-use crate::task::{make_env, task_name, BoxEnv, SharedEnv};
+use crate::task::{make_env, make_sim, task_name, BoxEnv, SharedEnv};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 

@@ -5,7 +5,7 @@ use super::*;
 
 /// Where demonstrations are recorded.
 enum DemoEnv {
-    Sim(Box<CubePick>),
+    Sim(Box<dyn ScriptedTask + Send>),
     Gym(SharedEnv),
 }
 
@@ -22,19 +22,17 @@ impl<A: Agent> Trainer<A> {
         let mut attempt = 0u64;
         // The demonstrator's own env (seeded resets make the demos the same
         // whichever instance records them).
-        let mut demo_env = match &self.cfg.gym {
-            None => DemoEnv::Sim(Box::new(CubePick::new(self.cfg.task.clone())?)),
-            Some(_) => match &self.shared_env {
-                Some(s) => DemoEnv::Gym(s.clone()),
-                None => return Err(LearnerError::Config("a gym task without its env".into())),
-            },
+        let mut demo_env = match (make_sim(&self.cfg)?, &self.shared_env) {
+            (Some(sim), _) => DemoEnv::Sim(sim),
+            (None, Some(s)) => DemoEnv::Gym(s.clone()),
+            (None, None) => return Err(LearnerError::Config("a gym task without its env".into())),
         };
         while self.buffer().num_episodes(SampleFrom::Demonstrations) < want {
             if attempt > 20 * want as u64 {
                 return Err(LearnerError::Config(format!(
                     "the expert failed {attempt} attempts at recording {want} demonstrations: \
-                     lower demos.noise ({}) or raise task.time_limit ({} ticks)",
-                    self.cfg.demos.noise, self.cfg.task.time_limit
+                     lower demos.noise ({}) or raise the task's time_limit",
+                    self.cfg.demos.noise
                 )));
             }
             let seed = mix(self.cfg.seed, STREAM_DEMO, attempt);
@@ -66,7 +64,7 @@ impl<A: Agent> Trainer<A> {
                         ))
                     }
                 },
-                (DemoEnv::Sim(env), _) => expert_episode(env, &mut expert, meta)?,
+                (DemoEnv::Sim(env), _) => expert_episode(env.as_mut(), &mut expert, meta)?,
                 (DemoEnv::Gym(_), None) => {
                     return Err(LearnerError::Config("a gym demo env without [gym]".into()))
                 }

@@ -1,0 +1,694 @@
+//! The comparison suite (`expo-ft suite`): tasks x methods x seeds, each
+//! cell a normal run directory (`<out>/<task>/<method>/s<seed>/run`), so a
+//! cell resumes like any run and a finished one is not run again; then one
+//! report over every finished cell: `results.md`, `results.csv` and a
+//! `<task>.png` per task (success and intervention rate against online
+//! steps, a line per method).
+//!
+//! Methods are what a cell's config is: the task's preset, changed as the
+//! method says. Those not built yet are refused by name.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::plot::{self, Panel, Series};
+use crate::{LearnerError, TrainConfig};
+
+/// The tasks a suite can run, with their presets.
+pub const TASKS: &[(&str, &str)] = &[
+    (
+        "cube-pick",
+        include_str!("../../../configs/train-cube-pick.toml"),
+    ),
+    ("insert", include_str!("../../../configs/train-insert.toml")),
+];
+
+/// A method of the comparison: EXPO-FT, a baseline or an ablation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Method {
+    /// The task's preset as it is.
+    ExpoFt,
+    /// The base policy after imitation only: no online phase.
+    Sft,
+    /// EXPO-FT without the simulated human.
+    NoInterventions,
+    /// EXPO-FT with half the human's step budget.
+    HalfInterventions,
+    /// EXPO-FT replanning every C steps (H grows to C where C > H).
+    Replan(usize),
+    /// EXPO-FT with an n-step chunk return.
+    NStep(usize),
+    /// Not built yet: refused with a clear error.
+    FrozenBase,
+    HgDagger,
+    HilSerl,
+    Dsrl,
+}
+
+/// Every method name `--methods` takes.
+pub const METHOD_NAMES: &[&str] = &[
+    "expo-ft",
+    "sft",
+    "no-interventions",
+    "half-interventions",
+    "replan-4",
+    "replan-8",
+    "replan-16",
+    "n-step-1",
+    "n-step-3",
+    "frozen-base",
+    "hg-dagger",
+    "hil-serl",
+    "dsrl",
+];
+
+impl std::str::FromStr for Method {
+    type Err = LearnerError;
+
+    fn from_str(s: &str) -> Result<Self, LearnerError> {
+        let num = |p: &str| s.strip_prefix(p).and_then(|n| n.parse::<usize>().ok());
+        Ok(match s {
+            "expo-ft" => Method::ExpoFt,
+            "sft" => Method::Sft,
+            "no-interventions" => Method::NoInterventions,
+            "half-interventions" => Method::HalfInterventions,
+            "frozen-base" => Method::FrozenBase,
+            "hg-dagger" => Method::HgDagger,
+            "hil-serl" => Method::HilSerl,
+            "dsrl" => Method::Dsrl,
+            _ => match (num("replan-"), num("n-step-")) {
+                (Some(c), _) if c >= 1 => Method::Replan(c),
+                (_, Some(n)) if n >= 1 => Method::NStep(n),
+                _ => {
+                    return Err(LearnerError::Config(format!(
+                        "unknown method {s:?}; expected one of {} (replan-C and n-step-N \
+                         take any C, N >= 1)",
+                        METHOD_NAMES.join(", ")
+                    )))
+                }
+            },
+        })
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Method::ExpoFt => f.write_str("expo-ft"),
+            Method::Sft => f.write_str("sft"),
+            Method::NoInterventions => f.write_str("no-interventions"),
+            Method::HalfInterventions => f.write_str("half-interventions"),
+            Method::Replan(c) => write!(f, "replan-{c}"),
+            Method::NStep(n) => write!(f, "n-step-{n}"),
+            Method::FrozenBase => f.write_str("frozen-base"),
+            Method::HgDagger => f.write_str("hg-dagger"),
+            Method::HilSerl => f.write_str("hil-serl"),
+            Method::Dsrl => f.write_str("dsrl"),
+        }
+    }
+}
+
+impl Method {
+    /// Whether the final evaluation runs the base policy alone (the
+    /// imitation-only methods, which train no critic).
+    pub fn base_only(self) -> bool {
+        matches!(self, Method::Sft)
+    }
+
+    /// Changes a task's preset into this method's config.
+    pub fn apply(self, cfg: &mut TrainConfig) -> Result<(), LearnerError> {
+        match self {
+            Method::ExpoFt => {}
+            Method::Sft => cfg.online.steps = 0,
+            Method::NoInterventions => cfg.human.enabled = false,
+            Method::HalfInterventions => cfg.human.budget_steps /= 2,
+            Method::Replan(c) => {
+                let a = &mut cfg.agent;
+                a.replan = c;
+                if c > a.horizon {
+                    a.horizon = c;
+                    a.base.horizon = c as i64;
+                }
+            }
+            Method::NStep(n) => cfg.agent.n_step = n,
+            Method::FrozenBase | Method::HgDagger | Method::HilSerl | Method::Dsrl => {
+                return Err(LearnerError::Config(format!(
+                    "method {self} is not built yet (the baselines issue): available now \
+                     are expo-ft, sft, no-interventions, half-interventions, replan-C, \
+                     n-step-N"
+                )))
+            }
+        }
+        cfg.validate()
+    }
+}
+
+/// The preset of a suite task.
+pub fn task_preset(task: &str) -> Result<TrainConfig, LearnerError> {
+    let (_, text) = TASKS
+        .iter()
+        .find(|(name, _)| *name == task)
+        .ok_or_else(|| {
+            let names: Vec<&str> = TASKS.iter().map(|(n, _)| *n).collect();
+            LearnerError::Config(format!(
+                "unknown suite task {task:?}; expected one of {}",
+                names.join(", ")
+            ))
+        })?;
+    TrainConfig::from_toml(text)
+}
+
+/// One cell of the matrix.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cell {
+    pub task: String,
+    pub method: Method,
+    pub seed: u64,
+    /// `<out>/<task>/<method>/s<seed>`.
+    pub dir: PathBuf,
+}
+
+impl Cell {
+    /// The cell's run directory.
+    pub fn run_dir(&self) -> PathBuf {
+        self.dir.join("run")
+    }
+
+    /// Where the final evaluation is recorded (its presence marks the cell
+    /// finished).
+    pub fn final_path(&self) -> PathBuf {
+        self.dir.join("final-eval.json")
+    }
+
+    pub fn finished(&self) -> bool {
+        self.final_path().is_file()
+    }
+
+    /// The cell's training config: the task's preset, the method, the seed,
+    /// `budget` online steps where given (not for `sft`), and with `smoke`
+    /// [`TrainConfig::tiny`]'s sizes (a check that the suite runs end to end
+    /// in seconds, not a result).
+    pub fn config(&self, budget: Option<u64>, smoke: bool) -> Result<TrainConfig, LearnerError> {
+        let mut cfg = task_preset(&self.task)?;
+        cfg.seed = self.seed;
+        if let Some(b) = budget {
+            cfg.online.steps = b;
+        }
+        if smoke {
+            cfg.make_tiny();
+        }
+        self.method.apply(&mut cfg)?;
+        Ok(cfg)
+    }
+}
+
+/// The matrix in run order: seed by seed, so a stopped suite has whole
+/// seeds of every cell rather than all seeds of the first cells.
+pub fn plan(out: &Path, tasks: &[String], methods: &[Method], seeds: u64) -> Vec<Cell> {
+    let mut cells = Vec::new();
+    for seed in 0..seeds {
+        for task in tasks {
+            for &method in methods {
+                cells.push(Cell {
+                    task: task.clone(),
+                    method,
+                    seed,
+                    dir: out
+                        .join(task)
+                        .join(method.to_string())
+                        .join(format!("s{seed}")),
+                });
+            }
+        }
+    }
+    cells
+}
+
+/// A cell's final evaluation, `final-eval.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinalEval {
+    pub trials: usize,
+    pub successes: usize,
+    /// The 95% Wilson interval of the success rate.
+    pub low: f64,
+    pub high: f64,
+    pub online_steps: u64,
+    /// The run's wall time, seconds (resumes add up).
+    pub wall_s: f64,
+}
+
+/// What the report reads from a finished cell.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CellResult {
+    pub task: String,
+    pub method: Method,
+    pub seed: u64,
+    /// (online steps, successes, trials) of every periodic evaluation.
+    pub evals: Vec<(u64, usize, usize)>,
+    /// (online steps at the episode's end, share of its steps a person
+    /// controlled) of every online episode.
+    pub episodes: Vec<(u64, f64)>,
+    pub human_steps: f64,
+    pub online_steps: u64,
+    pub control_hz: f64,
+    pub final_eval: FinalEval,
+    pub wall_s: f64,
+}
+
+impl CellResult {
+    /// The SFT policy's score (the first evaluation).
+    pub fn sft(&self) -> Option<(usize, usize)> {
+        self.evals.first().map(|&(_, k, n)| (k, n))
+    }
+
+    /// The last periodic evaluation.
+    pub fn last(&self) -> Option<(usize, usize)> {
+        self.evals.last().map(|&(_, k, n)| (k, n))
+    }
+
+    /// The best periodic score and the online steps of its first
+    /// occurrence.
+    pub fn best(&self) -> Option<(usize, usize, u64)> {
+        let best = self.evals.iter().map(|e| e.1).max()?;
+        self.evals
+            .iter()
+            .find(|e| e.1 == best)
+            .map(|&(steps, k, n)| (k, n, steps))
+    }
+
+    pub fn human_share(&self) -> f64 {
+        if self.online_steps == 0 {
+            0.0
+        } else {
+            self.human_steps / self.online_steps as f64
+        }
+    }
+}
+
+fn io(what: String) -> impl FnOnce(std::io::Error) -> LearnerError {
+    move |source| LearnerError::Io { what, source }
+}
+
+/// Reads a finished cell (its run's logs and its final evaluation).
+pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
+    let run = cell.run_dir();
+    let text = std::fs::read_to_string(cell.final_path())
+        .map_err(io(format!("read {}", cell.final_path().display())))?;
+    let final_eval: FinalEval = serde_json::from_str(&text)
+        .map_err(|e| LearnerError::Config(format!("{}: {e}", cell.final_path().display())))?;
+    let lines = |name: &str| {
+        crate::metrics::read_lines(&run.join(name))
+            .map_err(io(format!("read {}", run.join(name).display())))
+    };
+    let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(0.0);
+    let evals = lines("evals.jsonl")?
+        .iter()
+        .map(|e| {
+            (
+                num(e, "online_steps") as u64,
+                num(e, "successes") as usize,
+                num(e, "trials") as usize,
+            )
+        })
+        .collect();
+    let metrics = lines("metrics.jsonl")?;
+    let episodes: Vec<(u64, f64)> = metrics
+        .iter()
+        .map(|m| (num(m, "online_steps") as u64, num(m, "intervention_rate")))
+        .collect();
+    let human_steps = metrics
+        .iter()
+        .map(|m| num(m, "intervention_rate") * num(m, "length"))
+        .sum::<f64>()
+        .round();
+    let cfg = cell.config(None, false)?;
+    let control_hz = match &cfg.insert {
+        Some(i) => f64::from(i.control_hz),
+        None => f64::from(cfg.task.control_hz),
+    };
+    Ok(CellResult {
+        task: cell.task.clone(),
+        method: cell.method,
+        seed: cell.seed,
+        evals,
+        episodes,
+        human_steps,
+        online_steps: final_eval.online_steps,
+        control_hz,
+        wall_s: final_eval.wall_s,
+        final_eval,
+    })
+}
+
+fn frac(k: usize, n: usize) -> String {
+    format!("{k}/{n}")
+}
+
+/// `results.csv`: one row per cell.
+pub fn csv(results: &[CellResult]) -> String {
+    let mut out = String::from(
+        "task,method,seed,sft,last,best,best_at_steps,best_at_robot_min,final_successes,\
+         final_trials,final_low,final_high,online_steps,human_share,wall_min\n",
+    );
+    for r in results {
+        let (sk, sn) = r.sft().unwrap_or((0, 0));
+        let (lk, ln) = r.last().unwrap_or((0, 0));
+        let (bk, bn, bs) = r.best().unwrap_or((0, 0, 0));
+        let f = &r.final_eval;
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{:.1},{},{},{:.3},{:.3},{},{:.4},{:.1}",
+            r.task,
+            r.method,
+            r.seed,
+            frac(sk, sn),
+            frac(lk, ln),
+            frac(bk, bn),
+            bs,
+            bs as f64 / r.control_hz / 60.0,
+            f.successes,
+            f.trials,
+            f.low,
+            f.high,
+            r.online_steps,
+            r.human_share(),
+            r.wall_s / 60.0,
+        );
+    }
+    out
+}
+
+/// `results.md`: per task a table, a row per method, every seed's figures
+/// side by side.
+pub fn markdown(results: &[CellResult], command: &str) -> String {
+    let mut by_task: BTreeMap<&str, BTreeMap<Method, Vec<&CellResult>>> = BTreeMap::new();
+    for r in results {
+        by_task
+            .entry(&r.task)
+            .or_default()
+            .entry(r.method)
+            .or_default()
+            .push(r);
+    }
+    let mut out = String::from("# Suite results\n\n");
+    let _ = writeln!(out, "Command: `{command}`\n");
+    out.push_str(
+        "Per cell (seeds in order): the last periodic evaluation (x/30, no \
+         interventions), the final checkpoint's 100-trial score with its 95% \
+         interval, the online steps (and robot minutes) to the best periodic \
+         score, and the share of online steps a person controlled.\n",
+    );
+    for (task, methods) in &by_task {
+        let _ = write!(
+            out,
+            "\n## {task}\n\n![{task}]({task}.png)\n\n\
+             | method | seeds | last eval | final (100 trials) | steps to best | human share |\n\
+             |---|---|---|---|---|---|\n"
+        );
+        for (method, cells) in methods {
+            let join = |f: &dyn Fn(&CellResult) -> String| {
+                cells.iter().map(|c| f(c)).collect::<Vec<_>>().join(", ")
+            };
+            let last = join(&|c| {
+                let (k, n) = c.last().unwrap_or((0, 0));
+                frac(k, n)
+            });
+            let fin = join(&|c| {
+                let f = &c.final_eval;
+                format!(
+                    "{}/{} ({:.0}-{:.0}%)",
+                    f.successes,
+                    f.trials,
+                    100.0 * f.low,
+                    100.0 * f.high
+                )
+            });
+            let best = join(&|c| match c.best() {
+                Some((k, n, s)) => format!(
+                    "{} at {s} ({:.1} min)",
+                    frac(k, n),
+                    s as f64 / c.control_hz / 60.0
+                ),
+                None => "-".into(),
+            });
+            let human = join(&|c| format!("{:.1}%", 100.0 * c.human_share()));
+            let _ = writeln!(
+                out,
+                "| {method} | {} | {last} | {fin} | {best} | {human} |",
+                cells.len()
+            );
+        }
+    }
+    out
+}
+
+/// Line colours, one per method in order.
+const COLORS: [[u8; 3]; 8] = [
+    [214, 39, 40],
+    [31, 119, 180],
+    [44, 160, 44],
+    [255, 127, 14],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+];
+
+/// The mean over seeds of per-seed curves sampled at common x values
+/// (each curve held at its last value past its end).
+fn mean_curve(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64)> {
+    let mut xs: Vec<f64> = curves.iter().flatten().map(|p| p.0).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    xs.iter()
+        .map(|&x| {
+            let ys: Vec<f64> = curves
+                .iter()
+                .filter_map(|c| c.iter().take_while(|p| p.0 <= x).last().map(|p| p.1))
+                .collect();
+            (x, ys.iter().sum::<f64>() / ys.len().max(1) as f64)
+        })
+        .filter(|p| p.1.is_finite())
+        .collect()
+}
+
+/// The panels of one task's figure: success rate (periodic evaluations)
+/// and intervention rate (mean of the last 10 episodes) against online
+/// steps, a line per method, the mean over its seeds.
+pub fn task_panels(task: &str, results: &[CellResult]) -> Vec<Panel> {
+    let mut methods: BTreeMap<Method, Vec<&CellResult>> = BTreeMap::new();
+    for r in results.iter().filter(|r| r.task == task) {
+        methods.entry(r.method).or_default().push(r);
+    }
+    let (mut success, mut human) = (Vec::new(), Vec::new());
+    for (i, (method, cells)) in methods.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        let name = format!("{method} ({} seeds)", cells.len());
+        let evals: Vec<Vec<(f64, f64)>> = cells
+            .iter()
+            .map(|c| {
+                c.evals
+                    .iter()
+                    .map(|&(s, k, n)| (s as f64, k as f64 / n.max(1) as f64))
+                    .collect()
+            })
+            .collect();
+        let mut s = Series::line(&name, color, mean_curve(&evals));
+        s.markers = true;
+        success.push(s);
+        let rates: Vec<Vec<(f64, f64)>> = cells
+            .iter()
+            .map(|c| {
+                (0..c.episodes.len())
+                    .map(|j| {
+                        let lo = j.saturating_sub(9);
+                        let w = &c.episodes[lo..=j];
+                        let mean = w.iter().map(|e| e.1).sum::<f64>() / w.len() as f64;
+                        (c.episodes[j].0 as f64, mean)
+                    })
+                    .collect()
+            })
+            .collect();
+        human.push(Series::line(&name, color, mean_curve(&rates)));
+    }
+    let steps = "online steps".to_string();
+    vec![
+        Panel {
+            title: format!("{task}: success rate (30 trials, no interventions)"),
+            x_label: steps.clone(),
+            y_label: "success rate".into(),
+            y_range: Some((0.0, 1.0)),
+            series: success,
+        },
+        Panel {
+            title: format!("{task}: intervention rate (last 10 episodes)"),
+            x_label: steps,
+            y_label: "share of steps a person acted".into(),
+            y_range: Some((0.0, 1.0)),
+            series: human,
+        },
+    ]
+}
+
+/// Writes `results.md`, `results.csv` and one PNG per task into `out`.
+pub fn write_report(out: &Path, results: &[CellResult], command: &str) -> Result<(), LearnerError> {
+    let write = |name: &str, text: String| {
+        std::fs::write(out.join(name), text).map_err(io(format!("write {name}")))
+    };
+    write("results.md", markdown(results, command))?;
+    write("results.csv", csv(results))?;
+    let mut tasks: Vec<&str> = results.iter().map(|r| r.task.as_str()).collect();
+    tasks.dedup();
+    for task in tasks {
+        let path = out.join(format!("{task}.png"));
+        plot::write_png(&path, &task_panels(task, results))
+            .map_err(io(format!("write {}", path.display())))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_method_name_parses_back_to_itself_and_unknown_ones_are_named() {
+        for name in METHOD_NAMES {
+            let m: Method = name.parse().unwrap();
+            assert_eq!(&m.to_string(), name);
+        }
+        assert_eq!("replan-12".parse::<Method>().unwrap(), Method::Replan(12));
+        for bad in ["expo", "replan-0", "n-step-x", ""] {
+            let err = bad.parse::<Method>().unwrap_err().to_string();
+            assert!(err.contains("expo-ft, sft"), "{bad}: {err}");
+        }
+    }
+
+    fn cell(task: &str, method: &str) -> Cell {
+        plan(
+            Path::new("/s"),
+            &[task.into()],
+            &[method.parse().unwrap()],
+            1,
+        )
+        .remove(0)
+    }
+
+    #[test]
+    fn a_cells_config_is_its_tasks_preset_changed_as_its_method_says() {
+        let base = cell("insert", "expo-ft").config(None, false).unwrap();
+        assert_eq!(base, task_preset("insert").unwrap());
+        assert!(base.insert.is_some());
+        let sft = cell("insert", "sft").config(Some(500), false).unwrap();
+        assert_eq!(sft.online.steps, 0);
+        let budget = cell("cube-pick", "expo-ft")
+            .config(Some(500), false)
+            .unwrap();
+        assert_eq!(budget.online.steps, 500);
+        let r16 = cell("cube-pick", "replan-16").config(None, false).unwrap();
+        assert_eq!((r16.agent.replan, r16.agent.horizon), (16, 16));
+        assert_eq!(r16.agent.base.horizon, 16);
+        let r4 = cell("cube-pick", "replan-4").config(None, false).unwrap();
+        assert_eq!((r4.agent.replan, r4.agent.horizon), (4, 8));
+        let half = cell("cube-pick", "half-interventions")
+            .config(None, false)
+            .unwrap();
+        assert_eq!(half.human.budget_steps * 2, base.human.budget_steps);
+        let none = cell("cube-pick", "no-interventions")
+            .config(None, false)
+            .unwrap();
+        assert!(!none.human.enabled);
+        let n3 = cell("cube-pick", "n-step-3").config(None, false).unwrap();
+        assert_eq!(n3.agent.n_step, 3);
+        assert_eq!(n3.seed, 0);
+        let smoke = cell("insert", "expo-ft").config(None, true).unwrap();
+        assert_eq!(smoke.insert.as_ref().unwrap().image_size, 16);
+        assert_eq!(
+            smoke.agent.edit_scale, 0.05,
+            "smoke keeps the preset's algorithm"
+        );
+        for m in ["hg-dagger", "hil-serl", "dsrl", "frozen-base"] {
+            let err = cell("cube-pick", m)
+                .config(None, false)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(m) && err.contains("not built yet"), "{err}");
+        }
+        let err = task_preset("pool").unwrap_err().to_string();
+        assert!(err.contains("cube-pick, insert"), "{err}");
+    }
+
+    #[test]
+    fn the_plan_runs_seed_by_seed_with_a_directory_per_cell() {
+        let methods = [Method::ExpoFt, Method::Sft];
+        let cells = plan(Path::new("out"), &["a".into(), "b".into()], &methods, 2);
+        assert_eq!(cells.len(), 8);
+        assert!(cells[..4].iter().all(|c| c.seed == 0));
+        assert_eq!(cells[1].dir, Path::new("out/a/sft/s0"));
+        assert_eq!(cells[5].dir, Path::new("out/a/sft/s1"));
+        assert_eq!(cells[5].run_dir(), Path::new("out/a/sft/s1/run"));
+    }
+
+    fn result(method: Method, seed: u64, evals: Vec<(u64, usize, usize)>) -> CellResult {
+        CellResult {
+            task: "insert".into(),
+            method,
+            seed,
+            evals,
+            episodes: vec![(10, 1.0), (20, 0.0), (30, 0.5)],
+            human_steps: 15.0,
+            online_steps: 300,
+            control_hz: 10.0,
+            final_eval: FinalEval {
+                trials: 100,
+                successes: 97,
+                low: 0.915,
+                high: 0.99,
+                online_steps: 300,
+                wall_s: 120.0,
+            },
+            wall_s: 120.0,
+        }
+    }
+
+    #[test]
+    fn the_report_shows_each_cells_scores_first_best_and_human_share() {
+        let a = result(
+            Method::ExpoFt,
+            0,
+            vec![(0, 10, 30), (100, 29, 30), (200, 29, 30), (300, 28, 30)],
+        );
+        let b = result(Method::Sft, 0, vec![(0, 12, 30)]);
+        assert_eq!(a.best(), Some((29, 30, 100)), "the first of equal bests");
+        assert_eq!(a.sft(), Some((10, 30)));
+        assert!((a.human_share() - 0.05).abs() < 1e-12);
+        let csv = csv(&[a.clone(), b.clone()]);
+        let rows: Vec<&str> = csv.lines().collect();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(
+            rows[1],
+            "insert,expo-ft,0,10/30,28/30,29/30,100,0.2,97,100,0.915,0.990,300,0.0500,2.0"
+        );
+        assert!(rows[2].starts_with("insert,sft,0,12/30,12/30,12/30,0,"));
+        let md = markdown(&[a, b], "expo-ft suite --seeds 1");
+        assert!(md.contains("## insert"));
+        assert!(
+            md.contains(
+                "| expo-ft | 1 | 28/30 | 97/100 (92-99%) | 29/30 at 100 (0.2 min) | 5.0% |"
+            ),
+            "{md}"
+        );
+        assert!(md.contains("`expo-ft suite --seeds 1`"));
+    }
+
+    #[test]
+    fn seeds_are_averaged_at_every_step_any_of_them_was_measured_at() {
+        let curves = vec![vec![(0.0, 0.0), (10.0, 1.0)], vec![(0.0, 0.5), (5.0, 0.7)]];
+        let mean = mean_curve(&curves);
+        assert_eq!(mean, vec![(0.0, 0.25), (5.0, 0.35), (10.0, 0.85)]);
+    }
+}

@@ -117,6 +117,12 @@ pub struct ExpoFtConfig {
     /// temperature step per round at lr 3e-4 alpha stays within ~10% of 1
     /// over a run either way (docs/algorithm.md).
     pub adjust_target_entropy: bool,
+    /// HG-DAgger (the paper's imitation baseline) instead of EXPO-FT: the
+    /// base policy alone acts (one sample, no edits, no critic), and a round
+    /// is `base_steps` flow-matching steps on `base_data` batches only (no
+    /// critic, edit or temperature step). Set with `base_data =
+    /// "demos-and-human"` for HG-DAgger proper.
+    pub imitation_only: bool,
     pub critic: EnsembleConfig,
     pub critic_encoder: ObsEncoderConfig,
     pub edit: TanhGaussianConfig,
@@ -147,6 +153,7 @@ impl Default for ExpoFtConfig {
             base_data: BaseData::Successful,
             base_steps: 8,
             adjust_target_entropy: true,
+            imitation_only: false,
             critic: EnsembleConfig::default(),
             critic_encoder: ObsEncoderConfig::default(),
             edit: TanhGaussianConfig::default(),
@@ -962,6 +969,9 @@ impl ExpoFt {
     {
         reseed_torch(&mut self.rng);
         self.timings = RoundTimings::default();
+        if self.cfg.imitation_only {
+            return self.imitation_round(sample);
+        }
         let mut sums = UpdateInfo::default();
         let mut last = None;
         for _ in 0..self.cfg.utd {
@@ -1018,6 +1028,32 @@ impl ExpoFt {
         Ok(info)
     }
 
+    /// An imitation-only round (`imitation_only`): `base_steps` base steps,
+    /// each on its own `Base` batch.
+    fn imitation_round<F>(&mut self, mut sample: F) -> Result<UpdateInfo, AgentError>
+    where
+        F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
+    {
+        let mut base_loss = 0.0;
+        for _ in 0..self.cfg.base_steps {
+            let t = std::time::Instant::now();
+            let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?
+                .to_device(self.device);
+            self.timings.assembly += ms_since(t);
+            let t = std::time::Instant::now();
+            let obs = b.obs.augmented(&self.cfg.augment);
+            self.timings.augment += ms_since(t);
+            let t = std::time::Instant::now();
+            base_loss += self.base_step(&obs, &b.base_actions)?;
+            self.timings.base += ms_since(t);
+        }
+        self.updates += 1;
+        Ok(UpdateInfo {
+            base_loss: base_loss / self.cfg.base_steps as f64,
+            ..UpdateInfo::default()
+        })
+    }
+
     /// Supervised flow-matching step of the base policy alone (the SFT
     /// phase). Returns the loss.
     pub fn sft_step(&mut self, batch: &ChunkBatch) -> Result<f64, AgentError> {
@@ -1034,6 +1070,9 @@ impl ExpoFt {
     /// edits, scored by the minimum of a random pair of target Q-nets.
     pub fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         reseed_torch(&mut self.rng);
+        if self.cfg.imitation_only {
+            return base_decision(self.nets().act_base(obs)?);
+        }
         let members = target_members(&mut self.rng, &self.cfg, self.device);
         let mut timings = DecisionTimings::default();
         let decision = self.nets().act(obs, &members, &mut timings);
@@ -1437,9 +1476,22 @@ impl Policy for ExpoFt {
     }
 }
 
+/// The base policy's chunk as a decision (`imitation_only`): nothing scored
+/// it, so its Q is NaN (the acting metrics leave it out).
+fn base_decision(chunk: Vec<f32>) -> Result<Decision, AgentError> {
+    Ok(Decision {
+        chunk,
+        edited: false,
+        q: f32::NAN,
+    })
+}
+
 impl Policy for OtfPolicy {
     fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
         reseed_torch(&mut self.rng);
+        if self.cfg.imitation_only {
+            return base_decision(self.nets().act_base(obs)?);
+        }
         let members = target_members(&mut self.rng, &self.cfg, self.device);
         self.nets()
             .act(obs, &members, &mut DecisionTimings::default())

@@ -402,3 +402,71 @@ fn a_round_accounts_for_its_wall_time_part_by_part() {
     let wall = start.elapsed().as_secs_f64() * 1e3;
     assert!(agent.last_round_timings().total() <= wall);
 }
+
+#[test]
+fn an_imitation_only_agent_acts_with_its_base_and_trains_nothing_else() {
+    use expo_algos::expo_ft::BatchPurpose;
+    let _t = torch_lock();
+    let mut cfg = tiny_config();
+    cfg.imitation_only = true;
+    cfg.base_steps = 3;
+    let layout = Layout {
+        cameras: vec!["side".into()],
+        proprio_dim: 3,
+        action_dim: 2,
+    };
+    let mut agent = ExpoFt::new(cfg, layout, 0, Device::Cpu).unwrap();
+    let (_, obs) = tiny_agent();
+    let snapshot = |a: &ExpoFt| -> std::collections::BTreeMap<String, Tensor> {
+        a.var_stores()
+            .iter()
+            .flat_map(|(name, vs)| {
+                vs.variables()
+                    .into_iter()
+                    .map(move |(k, t)| (format!("{name}/{k}"), t.copy()))
+            })
+            .collect()
+    };
+    let before = snapshot(&agent);
+    let mut asked = Vec::new();
+    let info = agent
+        .update(|_, n, purpose| {
+            asked.push(purpose);
+            Ok(tiny_batch(n))
+        })
+        .unwrap();
+    assert_eq!(asked, vec![BatchPurpose::Base; 3], "base batches only");
+    assert!(info.base_loss > 0.0 && info.critic_loss == 0.0);
+    assert_eq!(agent.updates(), 1);
+    let after = snapshot(&agent);
+    assert_eq!(before.len(), after.len());
+    let changed: Vec<&String> = before
+        .iter()
+        .filter(|(name, a)| !a.equal(&after[*name]))
+        .map(|(name, _)| name)
+        .collect();
+    // Only base weights moved (not every one: the batch's proprio is zero).
+    assert!(changed.len() > 3, "{changed:?}");
+    assert!(
+        changed.iter().all(|n| n.starts_with("base/")),
+        "{changed:?}"
+    );
+    // Acting is the base policy's own sample: the same draw as act_base.
+    let mut twin = ExpoFt::new(
+        agent.config().clone(),
+        agent.layout().clone(),
+        7,
+        Device::Cpu,
+    )
+    .unwrap();
+    let mut again = ExpoFt::new(
+        agent.config().clone(),
+        agent.layout().clone(),
+        7,
+        Device::Cpu,
+    )
+    .unwrap();
+    let d = twin.act(&obs).unwrap();
+    assert_eq!(d.chunk, again.act_base(&obs).unwrap());
+    assert!(!d.edited && d.q.is_nan());
+}

@@ -18,10 +18,10 @@ pub struct SuiteArgs {
     /// Tasks, comma-separated (cube-pick, insert).
     #[arg(long, value_delimiter = ',', default_value = "cube-pick,insert")]
     pub tasks: Vec<String>,
-    /// Methods, comma-separated: expo-ft, sft, no-interventions,
-    /// half-interventions, replan-C, n-step-N (the baselines hg-dagger,
-    /// hil-serl, dsrl and frozen-base are not built yet).
-    #[arg(long, value_delimiter = ',', default_value = "expo-ft,sft")]
+    /// Methods, comma-separated: expo-ft, sft, hg-dagger, no-interventions,
+    /// half-interventions, replan-C, n-step-N (hil-serl, dsrl and
+    /// frozen-base are not built yet).
+    #[arg(long, value_delimiter = ',', default_value = "expo-ft,sft,hg-dagger")]
     pub methods: Vec<String>,
     /// Seeds per cell (0..K).
     #[arg(long, default_value_t = 3)]

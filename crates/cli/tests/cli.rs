@@ -333,7 +333,7 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         "--tasks",
         "insert",
         "--methods",
-        "expo-ft,sft",
+        "expo-ft,sft,hg-dagger",
         "--seeds",
         "1",
         "--budget",
@@ -348,11 +348,12 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     ];
     let (ok, text) = expo_ft(&args);
     assert!(ok, "{text}");
-    assert!(text.contains("2 to run"), "{text}");
+    assert!(text.contains("3 to run"), "{text}");
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
-    assert_eq!(rows.len(), 3, "{csv}");
+    assert_eq!(rows.len(), 4, "{csv}");
     assert!(rows[1].starts_with("insert,expo-ft,0,") && rows[2].starts_with("insert,sft,0,"));
+    assert!(rows[3].starts_with("insert,hg-dagger,0,"), "{csv}");
     // The SFT cell has no online phase; the EXPO-FT cell ran its budget.
     let fields = |r: &str| r.split(',').map(String::from).collect::<Vec<_>>();
     assert_eq!(fields(rows[2])[12], "0");
@@ -362,7 +363,7 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     // A second run finds every cell finished and runs nothing.
     let (ok, text) = expo_ft(&args);
     assert!(ok, "{text}");
-    assert!(text.contains("2 finished, 0 to run"), "{text}");
+    assert!(text.contains("3 finished, 0 to run"), "{text}");
     let (ok, text) = expo_ft(&[
         "suite",
         "--methods",

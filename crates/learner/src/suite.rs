@@ -41,9 +41,11 @@ pub enum Method {
     Replan(usize),
     /// EXPO-FT with an n-step chunk return.
     NStep(usize),
+    /// HG-DAgger: the base policy imitates the demonstrations and the
+    /// human's segments; no reward, no critic.
+    HgDagger,
     /// Not built yet: refused with a clear error.
     FrozenBase,
-    HgDagger,
     HilSerl,
     Dsrl,
 }
@@ -115,7 +117,7 @@ impl Method {
     /// Whether the final evaluation runs the base policy alone (the
     /// imitation-only methods, which train no critic).
     pub fn base_only(self) -> bool {
-        matches!(self, Method::Sft)
+        matches!(self, Method::Sft | Method::HgDagger)
     }
 
     /// Changes a task's preset into this method's config.
@@ -134,11 +136,15 @@ impl Method {
                 }
             }
             Method::NStep(n) => cfg.agent.n_step = n,
-            Method::FrozenBase | Method::HgDagger | Method::HilSerl | Method::Dsrl => {
+            Method::HgDagger => {
+                cfg.agent.imitation_only = true;
+                cfg.agent.base_data = expo_algos::expo_ft::BaseData::DemosAndHuman;
+            }
+            Method::FrozenBase | Method::HilSerl | Method::Dsrl => {
                 return Err(LearnerError::Config(format!(
                     "method {self} is not built yet (the baselines issue): available now \
-                     are expo-ft, sft, no-interventions, half-interventions, replan-C, \
-                     n-step-N"
+                     are expo-ft, sft, hg-dagger, no-interventions, half-interventions, \
+                     replan-C, n-step-N"
                 )))
             }
         }
@@ -397,16 +403,16 @@ pub fn markdown(results: &[CellResult], command: &str) -> String {
     let mut out = String::from("# Suite results\n\n");
     let _ = writeln!(out, "Command: `{command}`\n");
     out.push_str(
-        "Per cell (seeds in order): the last periodic evaluation (x/30, no \
-         interventions), the final checkpoint's 100-trial score with its 95% \
-         interval, the online steps (and robot minutes) to the best periodic \
+        "Per cell (seeds in order): the last periodic evaluation (no \
+         interventions), the final checkpoint's score over the suite's \
+         `--trials` with its 95% interval, the online steps (and robot minutes) to the best periodic \
          score, and the share of online steps a person controlled.\n",
     );
     for (task, methods) in &by_task {
         let _ = write!(
             out,
             "\n## {task}\n\n![{task}]({task}.png)\n\n\
-             | method | seeds | last eval | final (100 trials) | steps to best | human share |\n\
+             | method | seeds | last eval | final eval | steps to best | human share |\n\
              |---|---|---|---|---|---|\n"
         );
         for (method, cells) in methods {
@@ -487,7 +493,8 @@ pub fn task_panels(task: &str, results: &[CellResult]) -> Vec<Panel> {
     let (mut success, mut human) = (Vec::new(), Vec::new());
     for (i, (method, cells)) in methods.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
-        let name = format!("{method} ({} seeds)", cells.len());
+        let n = cells.len();
+        let name = format!("{method} ({n} seed{})", if n == 1 { "" } else { "s" });
         let evals: Vec<Vec<(f64, f64)>> = cells
             .iter()
             .map(|c| {
@@ -518,7 +525,7 @@ pub fn task_panels(task: &str, results: &[CellResult]) -> Vec<Panel> {
     let steps = "online steps".to_string();
     vec![
         Panel {
-            title: format!("{task}: success rate (30 trials, no interventions)"),
+            title: format!("{task}: success rate (periodic evaluations, no interventions)"),
             x_label: steps.clone(),
             y_label: "success rate".into(),
             y_range: Some((0.0, 1.0)),
@@ -611,7 +618,15 @@ mod tests {
             smoke.agent.edit_scale, 0.05,
             "smoke keeps the preset's algorithm"
         );
-        for m in ["hg-dagger", "hil-serl", "dsrl", "frozen-base"] {
+        let hg = cell("insert", "hg-dagger").config(None, false).unwrap();
+        assert!(hg.agent.imitation_only);
+        assert_eq!(
+            hg.agent.base_data,
+            expo_algos::expo_ft::BaseData::DemosAndHuman
+        );
+        assert!(Method::HgDagger.base_only() && Method::Sft.base_only());
+        assert!(!Method::ExpoFt.base_only());
+        for m in ["hil-serl", "dsrl", "frozen-base"] {
             let err = cell("cube-pick", m)
                 .config(None, false)
                 .unwrap_err()

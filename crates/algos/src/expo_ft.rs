@@ -1003,17 +1003,7 @@ impl ExpoFt {
                     self.timings.base += ms_since(t);
                     loss
                 } else {
-                    let t = std::time::Instant::now();
-                    let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?
-                        .to_device(self.device);
-                    self.timings.assembly += ms_since(t);
-                    let t = std::time::Instant::now();
-                    let base_obs = b.obs.augmented(&self.cfg.augment);
-                    self.timings.augment += ms_since(t);
-                    let t = std::time::Instant::now();
-                    let loss = self.base_step(&base_obs, &b.base_actions)?;
-                    self.timings.base += ms_since(t);
-                    loss
+                    self.base_step_on_own_batch(&mut sample)?
                 };
             }
             info.base_loss = base_loss / self.cfg.base_steps as f64;
@@ -1028,6 +1018,24 @@ impl ExpoFt {
         Ok(info)
     }
 
+    /// A base step on a `Base` batch of its own (augmented), timed.
+    fn base_step_on_own_batch<F>(&mut self, sample: &mut F) -> Result<f64, AgentError>
+    where
+        F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
+    {
+        let t = std::time::Instant::now();
+        let b =
+            sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?.to_device(self.device);
+        self.timings.assembly += ms_since(t);
+        let t = std::time::Instant::now();
+        let obs = b.obs.augmented(&self.cfg.augment);
+        self.timings.augment += ms_since(t);
+        let t = std::time::Instant::now();
+        let loss = self.base_step(&obs, &b.base_actions)?;
+        self.timings.base += ms_since(t);
+        Ok(loss)
+    }
+
     /// An imitation-only round (`imitation_only`): `base_steps` base steps,
     /// each on its own `Base` batch.
     fn imitation_round<F>(&mut self, mut sample: F) -> Result<UpdateInfo, AgentError>
@@ -1036,16 +1044,7 @@ impl ExpoFt {
     {
         let mut base_loss = 0.0;
         for _ in 0..self.cfg.base_steps {
-            let t = std::time::Instant::now();
-            let b = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?
-                .to_device(self.device);
-            self.timings.assembly += ms_since(t);
-            let t = std::time::Instant::now();
-            let obs = b.obs.augmented(&self.cfg.augment);
-            self.timings.augment += ms_since(t);
-            let t = std::time::Instant::now();
-            base_loss += self.base_step(&obs, &b.base_actions)?;
-            self.timings.base += ms_since(t);
+            base_loss += self.base_step_on_own_batch(&mut sample)?;
         }
         self.updates += 1;
         Ok(UpdateInfo {

@@ -246,7 +246,8 @@ fn check_base(
 ) -> Result<(), LearnerError> {
     let Some(now) = now else {
         return Err(LearnerError::Checkpoint(format!(
-            "{} leaves out the frozen weights of base checkpoint {} (sha256 {}), but this              run's base policy has no base checkpoint to take them from",
+            "{} leaves out the frozen weights of base checkpoint {} (sha256 {}), but this \
+             run's base policy has no base checkpoint to take them from",
             dir.display(),
             rec.checkpoint.display(),
             rec.sha256
@@ -254,7 +255,9 @@ fn check_base(
     };
     if now.sha256 != rec.sha256 || now.store != rec.store || now.names.len() != rec.tensors {
         return Err(LearnerError::Checkpoint(format!(
-            "{} was made from base checkpoint {} (sha256 {}, {} frozen tensors); this run's              base checkpoint {} has sha256 {} ({} frozen tensors): resume with the file the              run started from",
+            "{} was made from base checkpoint {} (sha256 {}, {} frozen tensors); this run's \
+             base checkpoint {} has sha256 {} ({} frozen tensors): resume with the file the \
+             run started from",
             dir.display(),
             rec.checkpoint.display(),
             rec.sha256,
@@ -284,7 +287,8 @@ fn load_trainable(
         let missing: Vec<&&String> = want.difference(&got).take(5).collect();
         let extra: Vec<&&String> = got.difference(&want).take(5).collect();
         return Err(LearnerError::Checkpoint(format!(
-            "{}: holds other variables than the base policy's trainable ones (missing              {missing:?}, unexpected {extra:?})",
+            "{}: holds other variables than the base policy's trainable ones (missing \
+             {missing:?}, unexpected {extra:?})",
             path.display()
         )));
     }

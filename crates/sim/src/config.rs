@@ -104,17 +104,9 @@ impl Default for CubePickConfig {
 impl CubePickConfig {
     /// Reads a TOML file; fields not given keep their defaults.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_toml(&text).map_err(|e| match e {
-            ConfigError::Parse { message, .. } => ConfigError::Parse {
-                path: path.display().to_string(),
-                message,
-            },
-            other => other,
-        })
+        let cfg: Self = read_toml(path)?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -128,10 +120,7 @@ impl CubePickConfig {
 
     /// The two camera specs (side, wrist) at the configured size.
     pub fn camera_specs(&self) -> Result<Vec<CameraSpec>, SpecError> {
-        Ok(vec![
-            CameraSpec::new("side", self.image_size, self.image_size)?,
-            CameraSpec::new("wrist", self.image_size, self.image_size)?,
-        ])
+        side_and_wrist(self.image_size)
     }
 
     pub fn substeps(&self) -> u32 {
@@ -186,6 +175,27 @@ impl CubePickConfig {
         }
         Ok(())
     }
+}
+
+/// A task config from a TOML file (fields not given keep their defaults;
+/// unknown fields are errors); the caller validates it.
+pub fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// The built-in tasks' two square cameras, `side` and `wrist`.
+pub fn side_and_wrist(size: u32) -> Result<Vec<CameraSpec>, SpecError> {
+    Ok(vec![
+        CameraSpec::new("side", size, size)?,
+        CameraSpec::new("wrist", size, size)?,
+    ])
 }
 
 /// A side camera must be finite, look somewhere other than straight down

@@ -119,23 +119,14 @@ impl Default for PoolShotConfig {
 impl PoolShotConfig {
     /// Reads a TOML file; fields not given keep their defaults.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        let cfg: Self = toml::from_str(&text).map_err(|e| ConfigError::Parse {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let cfg: Self = crate::config::read_toml(path)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
+    /// The two camera specs (side, wrist) at the configured size.
     pub fn camera_specs(&self) -> Result<Vec<CameraSpec>, ConfigError> {
-        Ok(vec![
-            CameraSpec::new("side", self.image_size, self.image_size)?,
-            CameraSpec::new("wrist", self.image_size, self.image_size)?,
-        ])
+        Ok(crate::config::side_and_wrist(self.image_size)?)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {

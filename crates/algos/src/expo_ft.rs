@@ -105,6 +105,8 @@ pub struct ExpoFtConfig {
     /// strong prior); our small flow policy, finetuned from 10 demos, learns
     /// from the online data much faster with 8 (cube-pick seed 1: 27/30 at
     /// 5k online steps against 19/30 with one), for ~1 s more per round.
+    /// 0 keeps the base policy frozen online (the paper's frozen-base
+    /// ablation; its loss is then NaN, not measured).
     pub base_steps: usize,
     /// Temperature target in the edit's own units: `-D/2 + D ln(beta)`
     /// (`D = C * A`), i.e. ALGORITHM.md's `-D/2` for the unscaled
@@ -183,9 +185,9 @@ impl ExpoFtConfig {
         if self.replan == 0 {
             return bad("replan (C) must be at least 1".into());
         }
-        if self.base_steps == 0 {
+        if self.imitation_only && self.base_steps == 0 {
             return bad(
-                "base_steps must be at least 1 (base-policy steps per update round)".into(),
+                "imitation_only needs base_steps >= 1: its rounds are base steps only".into(),
             );
         }
         if self.replan > self.horizon {
@@ -1006,7 +1008,11 @@ impl ExpoFt {
                     self.base_step_on_own_batch(&mut sample)?
                 };
             }
-            info.base_loss = base_loss / self.cfg.base_steps as f64;
+            // No base step (a frozen base): no loss was measured.
+            info.base_loss = match self.cfg.base_steps {
+                0 => f64::NAN,
+                n => base_loss / n as f64,
+            };
             let t = std::time::Instant::now();
             let (edit_loss, alpha, entropy) = self.edit_and_alpha_step(&obs, &batch.actions)?;
             self.timings.edit += ms_since(t);

@@ -470,3 +470,41 @@ fn an_imitation_only_agent_acts_with_its_base_and_trains_nothing_else() {
     assert_eq!(d.chunk, again.act_base(&obs).unwrap());
     assert!(!d.edited && d.q.is_nan());
 }
+
+#[test]
+fn a_frozen_base_takes_no_base_step_and_an_empty_imitation_round_is_refused() {
+    use expo_algos::expo_ft::BatchPurpose;
+    let _t = torch_lock();
+    let mut cfg = tiny_config();
+    cfg.base_steps = 0;
+    let layout = Layout {
+        cameras: vec!["side".into()],
+        proprio_dim: 3,
+        action_dim: 2,
+    };
+    let mut agent = ExpoFt::new(cfg.clone(), layout, 0, Device::Cpu).unwrap();
+    let base_before: Vec<(String, Tensor)> = {
+        let mut v: Vec<_> = agent.var_stores()[5].1.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v.into_iter().map(|(k, t)| (k, t.copy())).collect()
+    };
+    let mut asked = Vec::new();
+    let info = agent
+        .update(|_, n, purpose| {
+            asked.push(purpose);
+            Ok(tiny_batch(n))
+        })
+        .unwrap();
+    assert!(
+        asked.iter().all(|p| *p == BatchPurpose::Critic),
+        "{asked:?}"
+    );
+    assert!(info.base_loss.is_nan() && info.critic_loss.is_finite());
+    let base = agent.var_stores()[5].1.variables();
+    for (k, t) in &base_before {
+        assert!(t.equal(&base[k]), "frozen base weight {k} moved");
+    }
+    cfg.imitation_only = true;
+    let err = cfg.validate().unwrap_err().to_string();
+    assert!(err.contains("imitation_only needs base_steps"), "{err}");
+}

@@ -44,7 +44,7 @@ pub enum Method {
     /// HG-DAgger: the base policy imitates the demonstrations and the
     /// human's segments; no reward, no critic.
     HgDagger,
-    /// Not built yet: refused with a clear error.
+    /// EXPO-FT with the base policy frozen online (no base steps).
     FrozenBase,
     HilSerl,
     Dsrl,
@@ -140,11 +140,12 @@ impl Method {
                 cfg.agent.imitation_only = true;
                 cfg.agent.base_data = expo_algos::expo_ft::BaseData::DemosAndHuman;
             }
-            Method::FrozenBase | Method::HilSerl | Method::Dsrl => {
+            Method::FrozenBase => cfg.agent.base_steps = 0,
+            Method::HilSerl | Method::Dsrl => {
                 return Err(LearnerError::Config(format!(
                     "method {self} is not built yet (the baselines issue): available now \
-                     are expo-ft, sft, hg-dagger, no-interventions, half-interventions, \
-                     replan-C, n-step-N"
+                     are expo-ft, sft, hg-dagger, frozen-base, no-interventions, \
+                     half-interventions, replan-C, n-step-N"
                 )))
             }
         }
@@ -626,7 +627,11 @@ mod tests {
         );
         assert!(Method::HgDagger.base_only() && Method::Sft.base_only());
         assert!(!Method::ExpoFt.base_only());
-        for m in ["hil-serl", "dsrl", "frozen-base"] {
+        let frozen = cell("cube-pick", "frozen-base")
+            .config(None, false)
+            .unwrap();
+        assert_eq!(frozen.agent.base_steps, 0);
+        for m in ["hil-serl", "dsrl"] {
             let err = cell("cube-pick", m)
                 .config(None, false)
                 .unwrap_err()

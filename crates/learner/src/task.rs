@@ -262,17 +262,17 @@ pub fn make_sim(cfg: &TrainConfig) -> Result<Option<Box<dyn ScriptedTask + Send>
 
 /// The run's env: a built-in task, or the bridged gymnasium env (normalised).
 pub fn make_env(cfg: &TrainConfig) -> Result<BoxEnv, LearnerError> {
-    Ok(match &cfg.gym {
-        None => match &cfg.insert {
-            Some(insert) => Box::new(Insert::new(insert.clone())?),
-            None => Box::new(CubePick::new(cfg.task.clone())?),
-        },
-        Some(g) => {
+    match (make_sim(cfg)?, &cfg.gym) {
+        (Some(sim), _) => Ok(sim),
+        (None, Some(g)) => {
             let env = GymEnv::spawn(&g.bridge)
                 .map_err(|e| LearnerError::Config(format!("gym.bridge: {e}")))?;
-            Box::new(Normalized::new(Box::new(env)))
+            Ok(Box::new(Normalized::new(Box::new(env))))
         }
-    })
+        (None, None) => Err(LearnerError::Config(
+            "no task: neither a built-in sim nor [gym]".into(),
+        )),
+    }
 }
 
 /// The task's name in the replay's header and episode metadata.

@@ -121,14 +121,19 @@ fn inconsistent_configs_are_refused_with_the_reason() {
         .contains("base.horizon"));
 }
 
-/// A tiny agent (one 16x16 camera, 3-d proprio, 2-d actions) and an
-/// observation for it.
-fn tiny_agent() -> (ExpoFt, expo_core::Observation) {
-    let layout = Layout {
+/// One 16x16 camera, 3-d proprio, 2-d actions.
+fn tiny_layout() -> Layout {
+    Layout {
         cameras: vec!["side".into()],
         proprio_dim: 3,
         action_dim: 2,
-    };
+    }
+}
+
+/// A tiny agent (one 16x16 camera, 3-d proprio, 2-d actions) and an
+/// observation for it.
+fn tiny_agent() -> (ExpoFt, expo_core::Observation) {
+    let layout = tiny_layout();
     let agent = ExpoFt::new(tiny_config(), layout, 0, Device::Cpu).unwrap();
     let mut cameras = std::collections::BTreeMap::new();
     cameras.insert("side".to_string(), expo_core::Image::black(16, 16));
@@ -183,11 +188,7 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
         let mut cfg = tiny_config();
         cfg.base_data = base_data;
         cfg.base_steps = base_steps;
-        let layout = Layout {
-            cameras: vec!["side".into()],
-            proprio_dim: 3,
-            action_dim: 2,
-        };
+        let layout = tiny_layout();
         let mut agent = ExpoFt::new(cfg, layout, 0, Device::Cpu).unwrap();
         let mut asked = Vec::new();
         let info = agent
@@ -259,11 +260,7 @@ fn the_entropy_target_is_in_the_scaled_edits_units() {
 #[test]
 fn a_reachable_entropy_target_lowers_alpha_and_an_unreachable_one_raises_it() {
     let _t = torch_lock();
-    let layout = Layout {
-        cameras: vec!["side".into()],
-        proprio_dim: 3,
-        action_dim: 2,
-    };
+    let layout = tiny_layout();
     for adjust in [true, false] {
         let cfg = ExpoFtConfig {
             adjust_target_entropy: adjust,
@@ -410,11 +407,7 @@ fn an_imitation_only_agent_acts_with_its_base_and_trains_nothing_else() {
     let mut cfg = tiny_config();
     cfg.imitation_only = true;
     cfg.base_steps = 3;
-    let layout = Layout {
-        cameras: vec!["side".into()],
-        proprio_dim: 3,
-        action_dim: 2,
-    };
+    let layout = tiny_layout();
     let mut agent = ExpoFt::new(cfg, layout, 0, Device::Cpu).unwrap();
     let (_, obs) = tiny_agent();
     let snapshot = |a: &ExpoFt| -> std::collections::BTreeMap<String, Tensor> {
@@ -477,11 +470,7 @@ fn a_frozen_base_takes_no_base_step_and_an_empty_imitation_round_is_refused() {
     let _t = torch_lock();
     let mut cfg = tiny_config();
     cfg.base_steps = 0;
-    let layout = Layout {
-        cameras: vec!["side".into()],
-        proprio_dim: 3,
-        action_dim: 2,
-    };
+    let layout = tiny_layout();
     let mut agent = ExpoFt::new(cfg.clone(), layout, 0, Device::Cpu).unwrap();
     let base_before: Vec<(String, Tensor)> = {
         let mut v: Vec<_> = agent.var_stores()[5].1.variables().into_iter().collect();

@@ -217,7 +217,7 @@ fn seeded_resets_repeat_and_vary() {
     assert_eq!(oa.cameras["wrist"].data, ob.cameras["wrist"].data);
     assert_ne!(a.reset(8).unwrap().proprio, oa.proprio);
     let err = a.step(&Action::new(vec![0.0; 5])).unwrap_err().to_string();
-    assert!(err.contains('4') || err.contains("dim"), "{err}");
+    assert!(err.contains("action has 5 values, expected 4"), "{err}");
     assert!(a.step(&Action::new(vec![f32::NAN, 0.0, 0.0, 0.0])).is_err());
 }
 

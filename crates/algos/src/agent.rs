@@ -31,6 +31,12 @@ pub trait Policy {
     /// One decision: the chunk to execute (`replan()` actions) and where it
     /// came from.
     fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError>;
+    /// A decision of an evaluation (no exploration): the same as
+    /// [`Policy::act`] unless the method explores by sampling (the SAC
+    /// baselines act with their actor's mode here).
+    fn act_eval(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+        self.act(obs)
+    }
     /// The base policy alone (the imitation-only policy).
     fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError>;
     /// Actions per decision.

@@ -285,7 +285,7 @@ impl ObsTensors {
         })
     }
 
-    fn augmented(&self, cfg: &AugmentConfig) -> Self {
+    pub(crate) fn augmented(&self, cfg: &AugmentConfig) -> Self {
         Self {
             images: self.images.iter().map(|i| augment(i, cfg)).collect(),
             proprio: self.proprio.shallow_clone(),
@@ -357,13 +357,13 @@ impl ChunkBatch {
 /// every state (`s`, `s'`, acting) is encoded by the one online encoder,
 /// under stop-gradient except in the critic loss (as the authors' code,
 /// and DrQ-v2, do).
-struct Critic {
-    encoder: ObsEncoder,
-    q: EnsembleMlp,
+pub(crate) struct Critic {
+    pub(crate) encoder: ObsEncoder,
+    pub(crate) q: EnsembleMlp,
 }
 
 impl Critic {
-    fn new(
+    pub(crate) fn new(
         encoder_vs: &VarStore,
         q_vs: &VarStore,
         layout: &Layout,
@@ -379,13 +379,13 @@ impl Critic {
         Ok(Self { encoder, q })
     }
 
-    fn features(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
+    pub(crate) fn features(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
         Ok(self.encoder.forward(&obs.images, &obs.proprio)?)
     }
 }
 
 /// The ensemble of Q heads on `features (F) + chunk (C*A)`, under `q`.
-fn q_heads(
+pub(crate) fn q_heads(
     vs: &VarStore,
     feature_dim: i64,
     layout: &Layout,
@@ -400,13 +400,17 @@ fn q_heads(
 }
 
 /// Every member's Q: `features [R, F]`, `chunks [R, C*A]` -> `[E, R]`.
-fn q_values(q: &EnsembleMlp, features: &Tensor, chunks: &Tensor) -> Result<Tensor, AgentError> {
+pub(crate) fn q_values(
+    q: &EnsembleMlp,
+    features: &Tensor,
+    chunks: &Tensor,
+) -> Result<Tensor, AgentError> {
     let x = Tensor::cat(&[features, chunks], 1);
     Ok(q.forward(&x)?.squeeze_dim(2))
 }
 
 /// Only the members listed (`[J]`): `[J, R]`.
-fn q_members(
+pub(crate) fn q_members(
     q: &EnsembleMlp,
     features: &Tensor,
     chunks: &Tensor,
@@ -516,6 +520,10 @@ fn pi05_error(e: expo_pi05::Pi05Error) -> AgentError {
 pub enum BatchPurpose {
     Critic,
     Base,
+    /// RLPD's symmetric batch (HIL-SERL): half from the demonstrations and
+    /// the human segments of online episodes (HIL-SERL's demo buffer, which
+    /// its interventions join), half from the online episodes.
+    DemosAndOnline,
 }
 
 /// Names and sizes the networks are built for.
@@ -535,7 +543,7 @@ impl Layout {
         }
     }
 
-    fn chunk_dim(&self, c: usize) -> i64 {
+    pub fn chunk_dim(&self, c: usize) -> i64 {
         c as i64 * self.action_dim
     }
 }
@@ -639,7 +647,7 @@ impl DecisionTimings {
 }
 
 /// Milliseconds since `t`.
-fn ms_since(t: std::time::Instant) -> f64 {
+pub(crate) fn ms_since(t: std::time::Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
@@ -1206,12 +1214,12 @@ pub struct AgentCounters {
 
 /// Reseeds libtorch's generator from `rng`, so every random tensor is a
 /// function of state the checkpoint holds.
-fn reseed_torch(rng: &mut ChaCha8Rng) {
+pub(crate) fn reseed_torch(rng: &mut ChaCha8Rng) {
     tch::manual_seed((rng.next_u64() >> 1) as i64);
 }
 
 /// A random subset of `target_subsample` ensemble members, as indices.
-fn target_members(rng: &mut ChaCha8Rng, cfg: &ExpoFtConfig, device: Device) -> Tensor {
+pub(crate) fn target_members(rng: &mut ChaCha8Rng, cfg: &ExpoFtConfig, device: Device) -> Tensor {
     let e = cfg.critic.members as usize;
     let idx: Vec<i64> = sample_indices(rng, e, cfg.target_subsample)
         .into_iter()
@@ -1326,7 +1334,7 @@ impl ActingNets<'_> {
 }
 
 /// A chunk to act on, refused if any of its values is NaN or infinite.
-fn finite_chunk(chunk: Vec<f32>) -> Result<Vec<f32>, AgentError> {
+pub(crate) fn finite_chunk(chunk: Vec<f32>) -> Result<Vec<f32>, AgentError> {
     match chunk.iter().position(|x| !x.is_finite()) {
         None => Ok(chunk),
         Some(i) => Err(AgentError::NonFinite(format!(

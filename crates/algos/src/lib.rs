@@ -4,8 +4,10 @@ pub mod adam;
 pub mod agent;
 pub mod augment;
 pub mod expo_ft;
+pub mod sac;
 
 pub use agent::{optimizer_tensors, Agent, FrozenBase, Metrics, Policy, Published, Sampler};
+pub use sac::{Algorithm, SacAgent, SacConfig, SacPolicy};
 
 use thiserror::Error;
 

@@ -74,6 +74,7 @@ pub fn serve(args: &ServeArgs) -> Result<()> {
             quarantine_damaged: args.quarantine_damaged,
             progress: !args.quiet,
         },
+        &expo_learner::train::make_expo_ft,
     )?;
     let mut opts = ServeOptions::loopback(args.port);
     opts.bind = SocketAddr::new(args.host, args.port);

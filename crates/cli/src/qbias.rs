@@ -13,7 +13,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use expo_algos::expo_ft::{ChunkBatch, ExpoFt, Layout};
+use expo_algos::expo_ft::{ChunkBatch, Layout};
 use expo_core::Env;
 use expo_learner::checkpoint;
 use expo_replay::{ChunkStart, EpisodeStore, ReplayBuffer, SampleFrom};
@@ -67,7 +67,7 @@ pub fn q_bias(args: &QBiasArgs) -> Result<()> {
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let cameras = layout.cameras.clone();
     let device = cfg.device.tch()?;
-    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, device)?;
+    let mut agent = expo_learner::train::make_expo_ft(&cfg, layout)?;
     let state = checkpoint::load(&dir, &mut agent)?;
     let store = EpisodeStore::open(&args.run.join("replay"))
         .with_context(|| format!("open {}/replay", args.run.display()))?;

@@ -18,9 +18,9 @@ pub struct SuiteArgs {
     /// Tasks, comma-separated (cube-pick, insert).
     #[arg(long, value_delimiter = ',', default_value = "cube-pick,insert")]
     pub tasks: Vec<String>,
-    /// Methods, comma-separated: expo-ft, sft, hg-dagger, frozen-base,
-    /// no-interventions, half-interventions, replan-C, n-step-N (hil-serl
-    /// and dsrl are not built yet).
+    /// Methods, comma-separated: expo-ft, sft, hg-dagger, hil-serl, dsrl,
+    /// and the EXPO-FT ablations frozen-base, no-interventions,
+    /// half-interventions, replan-C, n-step-N.
     #[arg(long, value_delimiter = ',', default_value = "expo-ft,sft,hg-dagger")]
     pub methods: Vec<String>,
     /// Seeds per cell (0..K).

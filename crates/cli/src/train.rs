@@ -4,8 +4,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use expo_algos::expo_ft::{ExpoFt, Layout};
+use expo_algos::expo_ft::Layout;
+use expo_algos::{Agent, Algorithm};
 use expo_core::Env;
+use expo_learner::train::MakeAgent;
 use expo_learner::{checkpoint, evaluate, Limits, TrainConfig, Trainer};
 
 #[derive(Args)]
@@ -54,16 +56,33 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         };
         cfg.demos.lerobot = Some(PathBuf::from(dir));
     }
-    let mut trainer = open_run(
-        cfg,
-        &args.out,
-        Opening {
-            resume: args.resume,
-            config_given: args.config.is_some() || args.seed.is_some() || args.demos.is_some(),
-            quarantine_damaged: args.quarantine_damaged,
-            progress: !args.quiet,
-        },
-    )?;
+    let how = Opening {
+        resume: args.resume,
+        config_given: args.config.is_some() || args.seed.is_some() || args.demos.is_some(),
+        quarantine_damaged: args.quarantine_damaged,
+        progress: !args.quiet,
+    };
+    // A resumed run goes on with its own method, whatever --config says
+    // (a differing --config is refused by `open_run`).
+    let algorithm = match checkpoint::locate(&args.out.join("checkpoint")) {
+        Some(dir) if args.resume => checkpoint::load_config(&dir)?.algorithm,
+        _ => cfg.algorithm,
+    };
+    match algorithm {
+        Algorithm::ExpoFt => {
+            let trainer = open_run(cfg, &args.out, how, &expo_learner::train::make_expo_ft)?;
+            run_and_report(trainer, args)
+        }
+        Algorithm::HilSerl | Algorithm::Dsrl => {
+            let trainer = open_run(cfg, &args.out, how, &expo_learner::train::make_sac)?;
+            run_and_report(trainer, args)
+        }
+    }
+}
+
+/// Runs an opened trainer to its end (or `--stop-after-episodes`) and prints
+/// the summary.
+fn run_and_report<A: Agent>(mut trainer: Trainer<A>, args: &TrainArgs) -> Result<()> {
     let s = trainer.run(Limits {
         episodes: args.stop_after_episodes,
     })?;
@@ -131,9 +150,8 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let cfg = checkpoint::load_config(&dir)?;
     let mut env = expo_learner::task::make_env(&cfg)?;
     let layout = Layout::new(env.observation_spec(), env.action_spec());
-    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
-    let state = checkpoint::load(&dir, &mut agent)?;
-    let out = evaluate(&mut agent, &mut *env, args.trials, args.base_only)?;
+    let (mut policy, state) = expo_learner::train::load_policy(&dir, &cfg, layout)?;
+    let out = evaluate(&mut *policy, &mut *env, args.trials, args.base_only)?;
     // Task progress, where the env is a built-in sim (read from its state).
     let progress = match env.sim().and_then(expo_sim::scripted) {
         Some(task) => format!(
@@ -164,7 +182,11 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         args.trials,
         100.0 * lo,
         100.0 * hi,
-        if args.base_only { "base" } else { "EXPO-FT" },
+        match (args.base_only, cfg.algorithm) {
+            (true, _) => "base".to_string(),
+            (false, Algorithm::ExpoFt) => "EXPO-FT".to_string(),
+            (false, other) => other.to_string(),
+        },
         state.online_steps,
         out.mean_length,
     );
@@ -208,7 +230,12 @@ pub struct Opening {
 /// Opens (or resumes) the run in `out`: refuses a resume whose given
 /// config differs from the run's own, moves damaged episode files aside
 /// when asked, and names the way forward when one blocks the resume.
-pub fn open_run(cfg: TrainConfig, out: &Path, how: Opening) -> Result<Trainer> {
+pub fn open_run<A: Agent>(
+    cfg: TrainConfig,
+    out: &Path,
+    how: Opening,
+    make: &MakeAgent<A>,
+) -> Result<Trainer<A>> {
     if how.resume && how.config_given {
         if let Some(dir) = checkpoint::locate(&out.join("checkpoint")) {
             let theirs = checkpoint::load_config(&dir)?;
@@ -235,7 +262,7 @@ pub fn open_run(cfg: TrainConfig, out: &Path, how: Opening) -> Result<Trainer> {
             );
         }
     }
-    match Trainer::open(cfg, out, how.resume, how.progress) {
+    match Trainer::open_with(cfg, out, how.resume, how.progress, make) {
         Err(e) if e.is_damaged_episode() => Err(anyhow::Error::new(e).context(format!(
             "the replay of {} holds a damaged episode file; nothing was changed. \
              Resuming with --quarantine-damaged moves it to replay/quarantine/ and says how \

@@ -367,9 +367,62 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     let (ok, text) = expo_ft(&[
         "suite",
         "--methods",
-        "hil-serl",
+        "hil-sirl",
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(!ok && text.contains("not built yet"), "{text}");
+    assert!(!ok && text.contains("unknown method"), "{text}");
+}
+
+#[test]
+fn a_smoke_suite_trains_and_evaluates_the_rl_baselines() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("suite");
+    let (ok, text) = expo_ft(&[
+        "suite",
+        "--tasks",
+        "cube-pick",
+        "--methods",
+        "hil-serl,dsrl",
+        "--seeds",
+        "1",
+        "--budget",
+        "40",
+        "--trials",
+        "2",
+        "--jobs",
+        "2",
+        "--smoke",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert!(rows[1].starts_with("cube-pick,hil-serl,0,"), "{csv}");
+    assert!(rows[2].starts_with("cube-pick,dsrl,0,"), "{csv}");
+    for (method, metric) in [("hil-serl", "actor_loss"), ("dsrl", "distill_loss")] {
+        let run = out.join("cube-pick").join(method).join("s0/run");
+        let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(
+            config.contains(&format!("algorithm = \"{method}\"")),
+            "{config}"
+        );
+        // Its update rounds ran and logged the method's own figures.
+        let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        assert!(metrics.contains(metric), "{method}: {metrics}");
+        let (ok, text) = expo_ft(&[
+            "eval",
+            "--checkpoint",
+            run.join("checkpoint").to_str().unwrap(),
+            "--trials",
+            "1",
+        ]);
+        assert!(ok && text.contains(&format!("{method} policy")), "{text}");
+    }
+    // EXPO-FT's own commands refuse a baseline's run by name.
+    let run = out.join("cube-pick/dsrl/s0/run");
+    let (ok, text) = expo_ft(&["q-bias", "--run", run.to_str().unwrap()]);
+    assert!(!ok && text.contains("algorithm is dsrl"), "{text}");
 }

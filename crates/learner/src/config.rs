@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use expo_algos::expo_ft::ExpoFtConfig;
+use expo_algos::{Algorithm, SacConfig};
 use expo_sim::{CubePickConfig, HumanConfig, InsertConfig};
 use serde::{Deserialize, Serialize};
 
@@ -24,6 +25,11 @@ pub struct TrainConfig {
     /// after every update round; frozen base weights once.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub acting_device: Option<ComputeDevice>,
+    /// The method: `"expo-ft"` (the default), or one of the paper's RL
+    /// baselines, `"hil-serl"` or `"dsrl"` (`expo_algos::sac`), which take
+    /// what they share with EXPO-FT from `[agent]` and the rest from `[sac]`.
+    #[serde(skip_serializing_if = "is_default")]
+    pub algorithm: Algorithm,
     pub task: CubePickConfig,
     pub demos: DemoConfig,
     pub sft: SftConfig,
@@ -31,6 +37,9 @@ pub struct TrainConfig {
     pub eval: EvalConfig,
     pub human: HumanConfig,
     pub agent: ExpoFtConfig,
+    /// The SAC baselines' own settings (unused by EXPO-FT).
+    #[serde(skip_serializing_if = "is_default")]
+    pub sac: SacConfig,
     /// The actor: intervention device, hand-back, safety clamps.
     pub actor: ActorConfig,
     /// Train on a gymnasium env through the bridge instead of cube-pick
@@ -41,6 +50,10 @@ pub struct TrainConfig {
     /// then unused; configs/train-insert.toml is its preset).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub insert: Option<InsertConfig>,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 /// A tensor device: `"cpu"`, `"cuda"` (device 0) or `"cuda:N"`.
@@ -301,6 +314,18 @@ impl TrainConfig {
             .validate()
             .map_err(|e| LearnerError::Config(format!("agent: {e}")))?;
         let bad = |m: &str| Err(LearnerError::Config(m.to_string()));
+        if self.algorithm != Algorithm::ExpoFt {
+            self.sac
+                .validate()
+                .map_err(|e| LearnerError::Config(format!("{}: {e}", self.algorithm)))?;
+        }
+        if self.algorithm == Algorithm::HilSerl && self.sft.steps > 0 {
+            return bad(
+                "algorithm = \"hil-serl\" trains from scratch (RLPD) and takes no imitation \
+                 steps: set sft.steps = 0 (the demonstrations still fill half of every critic \
+                 batch)",
+            );
+        }
         if self.demos.episodes == 0 && self.demos.lerobot.is_none() {
             return bad(
                 "demos.episodes must be at least 1 (or demos.lerobot a dataset): SFT needs \
@@ -536,5 +561,38 @@ mod tests {
         assert!(err.to_string().contains("at least 1"), "{err}");
         let err = TrainConfig::from_toml("[task]\nimage_size = 500\n").unwrap_err();
         assert!(err.to_string().contains("500x500"), "{err}");
+    }
+
+    #[test]
+    fn a_baselines_config_reads_back_and_its_misfits_are_named() {
+        let text = "algorithm = \"dsrl\"\n[sac]\nnoise_scale = 1.5\nutd = 4\n";
+        let cfg = TrainConfig::from_toml(text).unwrap();
+        assert_eq!(cfg.algorithm, Algorithm::Dsrl);
+        assert_eq!((cfg.sac.noise_scale, cfg.sac.utd), (1.5, 4));
+        assert_eq!(
+            TrainConfig::from_toml(&cfg.to_toml().unwrap()).unwrap(),
+            cfg
+        );
+        // EXPO-FT's config.toml carries neither key.
+        let plain = TrainConfig::default().to_toml().unwrap();
+        assert!(
+            !plain.contains("algorithm") && !plain.contains("[sac]"),
+            "{plain}"
+        );
+        let err = TrainConfig::from_toml("algorithm = \"hil-serl\"\n").unwrap_err();
+        assert!(err.to_string().contains("sft.steps = 0"), "{err}");
+        let ok = "algorithm = \"hil-serl\"\n[sft]\nsteps = 0\n";
+        assert_eq!(
+            TrainConfig::from_toml(ok).unwrap().algorithm,
+            Algorithm::HilSerl
+        );
+        let err = TrainConfig::from_toml("algorithm = \"dsrl\"\n[sac]\nutd = 0\n").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("dsrl: invalid agent config: sac.utd"),
+            "{err}"
+        );
+        let err = TrainConfig::from_toml("algorithm = \"sac\"\n").unwrap_err();
+        assert!(err.to_string().contains("hil-serl"), "{err}");
     }
 }

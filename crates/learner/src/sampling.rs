@@ -7,19 +7,48 @@ use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
+/// Where a minibatch's transitions come from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Draw {
+    /// Uniform over the steps of the episodes a filter keeps.
+    From(SampleFrom),
+    /// RLPD-style: `fraction` of the batch from `demo_side`, the rest from
+    /// the online episodes (see [`ReplayBuffer::sample_mixed_from`]).
+    Mixed {
+        demo_side: SampleFrom,
+        fraction: f32,
+    },
+}
+
+impl Draw {
+    /// The critic's draw of EXPO-FT: uniform over everything, or mixed
+    /// with the demonstrations when `demo_fraction` is set.
+    pub fn critic(demo_fraction: Option<f32>) -> Self {
+        match demo_fraction {
+            Some(fraction) => Draw::Mixed {
+                demo_side: SampleFrom::Demonstrations,
+                fraction,
+            },
+            None => Draw::From(SampleFrom::All),
+        }
+    }
+}
+
 /// Draws a minibatch of chunk transitions.
 pub fn sample_batch(
     buffer: &ReplayBuffer,
     spec: &ChunkSpec,
-    from: SampleFrom,
-    demo_fraction: Option<f32>,
+    draw: Draw,
     cameras: &[String],
     rng: &mut ChaCha8Rng,
     n: usize,
 ) -> Result<ChunkBatch, AgentError> {
-    let starts = match (from, demo_fraction) {
-        (SampleFrom::All, Some(f)) => buffer.sample_mixed(n, f, rng)?,
-        _ => buffer.sample_starts(n, from, rng)?,
+    let starts = match draw {
+        Draw::Mixed {
+            demo_side,
+            fraction,
+        } => buffer.sample_mixed_from(n, fraction, demo_side, rng)?,
+        Draw::From(from) => buffer.sample_starts(n, from, rng)?,
     };
     let transitions = starts
         .iter()

@@ -6,7 +6,7 @@
 //! steps, a line per method).
 //!
 //! Methods are what a cell's config is: the task's preset, changed as the
-//! method says. Those not built yet are refused by name.
+//! method says (the RL baselines by its `algorithm`).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -14,8 +14,10 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use expo_algos::Algorithm;
+
 use crate::plot::{self, Panel, Series};
-use crate::{LearnerError, TrainConfig};
+use crate::{LearnerError, Schedule, TrainConfig};
 
 /// The tasks a suite can run, with their presets.
 pub const TASKS: &[(&str, &str)] = &[
@@ -46,7 +48,9 @@ pub enum Method {
     HgDagger,
     /// EXPO-FT with the base policy frozen online (no base steps).
     FrozenBase,
+    /// HIL-SERL: RLPD from scratch with the human's interventions.
     HilSerl,
+    /// DSRL: SAC over the frozen SFT base's input noise, no interventions.
     Dsrl,
 }
 
@@ -141,12 +145,27 @@ impl Method {
                 cfg.agent.base_data = expo_algos::expo_ft::BaseData::DemosAndHuman;
             }
             Method::FrozenBase => cfg.agent.base_steps = 0,
-            Method::HilSerl | Method::Dsrl => {
-                return Err(LearnerError::Config(format!(
-                    "method {self} is not built yet (the baselines issue): available now \
-                     are expo-ft, sft, hg-dagger, frozen-base, no-interventions, \
-                     half-interventions, replan-C, n-step-N"
-                )))
+            // The paper's appendix: RLPD from scratch (no imitation phase),
+            // one action per decision as HIL-SERL acts, the human's
+            // interventions on, about one critic step per env step (UTD 10
+            // rounds every 10 steps; the paper's asynchronous learner
+            // averaged one optimizer step per env step).
+            Method::HilSerl => {
+                cfg.algorithm = Algorithm::HilSerl;
+                cfg.sft.steps = 0;
+                let a = &mut cfg.agent;
+                a.replan = 1;
+                a.horizon = 1;
+                a.base.horizon = 1;
+                cfg.online.schedule = Schedule::PerStep { every: 10 };
+            }
+            // DSRL steers the SFT base's noise and cannot take the human's
+            // actions online (the paper, related work): no interventions;
+            // the same update rate as HIL-SERL.
+            Method::Dsrl => {
+                cfg.algorithm = Algorithm::Dsrl;
+                cfg.human.enabled = false;
+                cfg.online.schedule = Schedule::PerStep { every: 10 };
             }
         }
         cfg.validate()
@@ -593,6 +612,7 @@ mod tests {
         assert!(base.insert.is_some());
         let sft = cell("insert", "sft").config(Some(500), false).unwrap();
         assert_eq!(sft.online.steps, 0);
+        let base_cube = cell("cube-pick", "expo-ft").config(None, false).unwrap();
         let budget = cell("cube-pick", "expo-ft")
             .config(Some(500), false)
             .unwrap();
@@ -631,13 +651,26 @@ mod tests {
             .config(None, false)
             .unwrap();
         assert_eq!(frozen.agent.base_steps, 0);
-        for m in ["hil-serl", "dsrl"] {
-            let err = cell("cube-pick", m)
-                .config(None, false)
-                .unwrap_err()
-                .to_string();
-            assert!(err.contains(m) && err.contains("not built yet"), "{err}");
-        }
+        let hil = cell("insert", "hil-serl").config(None, false).unwrap();
+        assert_eq!(hil.algorithm, Algorithm::HilSerl);
+        assert_eq!(
+            (hil.sft.steps, hil.agent.replan, hil.agent.horizon),
+            (0, 1, 1)
+        );
+        assert!(
+            hil.human.enabled,
+            "HIL-SERL takes the human's interventions"
+        );
+        assert_eq!(hil.online.schedule, Schedule::PerStep { every: 10 });
+        let dsrl = cell("cube-pick", "dsrl").config(None, false).unwrap();
+        assert_eq!(dsrl.algorithm, Algorithm::Dsrl);
+        assert!(!dsrl.human.enabled, "DSRL cannot take the human's actions");
+        assert_eq!(
+            dsrl.sft.steps, base_cube.sft.steps,
+            "DSRL steers the SFT base"
+        );
+        assert_eq!(dsrl.agent.replan, base_cube.agent.replan);
+        assert!(!Method::HilSerl.base_only() && !Method::Dsrl.base_only());
         let err = task_preset("pool").unwrap_err().to_string();
         assert!(err.contains("cube-pick, insert"), "{err}");
     }

@@ -24,7 +24,7 @@ use expo_algos::expo_ft::BatchPurpose;
 use expo_algos::{Agent, Metrics};
 use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
 
-use crate::sampling::sample_batch;
+use crate::sampling::{sample_batch, Draw};
 use crate::state::TrainerState;
 use crate::{checkpoint, LearnerError, TrainConfig};
 
@@ -67,20 +67,16 @@ impl Sampling {
         buffer: &RwLock<ReplayBuffer>,
     ) -> Result<Metrics, LearnerError> {
         Ok(agent.update_round(&mut |rng, n, purpose| {
-            let from = match purpose {
-                BatchPurpose::Critic => SampleFrom::All,
-                BatchPurpose::Base => self.base_from,
+            let draw = match purpose {
+                BatchPurpose::Critic => Draw::critic(self.demo_fraction),
+                BatchPurpose::Base => Draw::From(self.base_from),
+                BatchPurpose::DemosAndOnline => Draw::Mixed {
+                    demo_side: SampleFrom::DemosAndHuman,
+                    fraction: 0.5,
+                },
             };
             let buffer = read(buffer);
-            sample_batch(
-                &buffer,
-                &self.spec,
-                from,
-                self.demo_fraction,
-                &self.cameras,
-                rng,
-                n,
-            )
+            sample_batch(&buffer, &self.spec, draw, &self.cameras, rng, n)
         })?)
     }
 }

@@ -446,13 +446,27 @@ impl ReplayBuffer {
         demo_fraction: f32,
         rng: &mut R,
     ) -> Result<Vec<ChunkStart>, BufferError> {
+        self.sample_mixed_from(n, demo_fraction, SampleFrom::Demonstrations, rng)
+    }
+
+    /// [`Self::sample_mixed`] with another filter on the demonstration side:
+    /// HIL-SERL's RLPD batch takes [`SampleFrom::DemosAndHuman`] there (its
+    /// demo buffer, which the interventions join), the online side stays
+    /// every online episode.
+    pub fn sample_mixed_from<R: Rng + ?Sized>(
+        &self,
+        n: usize,
+        demo_fraction: f32,
+        demo_side: SampleFrom,
+        rng: &mut R,
+    ) -> Result<Vec<ChunkStart>, BufferError> {
         if !(0.0..=1.0).contains(&demo_fraction) {
             return Err(BufferError::BadDemoFraction {
                 fraction: demo_fraction,
             });
         }
         self.nonempty_index(SampleFrom::All)?;
-        let demos = self.indices.get(SampleFrom::Demonstrations);
+        let demos = self.indices.get(demo_side);
         let online = self.indices.get(SampleFrom::Online);
         let n_demo = if online.is_empty() {
             n

@@ -37,7 +37,7 @@ pub fn evaluate(
             let chunk = if base_only {
                 agent.act_base(&obs)?
             } else {
-                agent.act(&obs)?.chunk
+                agent.act_eval(&obs)?.chunk
             };
             for k in 0..c {
                 let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;

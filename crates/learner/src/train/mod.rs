@@ -19,7 +19,7 @@ use std::sync::{Arc, Mutex, MutexGuard, RwLock, RwLockReadGuard, RwLockWriteGuar
 use std::time::Instant;
 
 use expo_algos::expo_ft::{Decision, ExpoFt, Layout};
-use expo_algos::{Agent, Metrics, Policy, Published};
+use expo_algos::{Agent, Algorithm, Metrics, Policy, Published, SacAgent};
 use expo_core::{
     Action, ActorEpisode, Env, Episode, EpisodeKind, EpisodeMeta, Observation, Source, StepRecord,
 };
@@ -38,7 +38,7 @@ use crate::actor::{
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
-use crate::sampling::sample_batch;
+use crate::sampling::{sample_batch, Draw};
 pub use crate::state::{EvalRecord, Phase, TrainerState};
 use crate::streams::{mix, STREAM_ACTING, STREAM_DEMO, STREAM_EVAL, STREAM_EXPERT};
 use crate::updater::{lock, read, write, Plan, Sampling, Updater};
@@ -54,7 +54,7 @@ pub use curves::{write_curves, write_tensorboard};
 use episodes::OpenEpisode;
 pub use episodes::{SessionStart, LOCAL_ACTOR};
 pub use eval::{evaluate, EvalOutcome};
-pub use open::{lock_run_dir, quarantine_damaged, MakeAgent};
+pub use open::{load_policy, lock_run_dir, make_expo_ft, make_sac, quarantine_damaged, MakeAgent};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of
 /// different runs and seeds are comparable.

@@ -9,20 +9,81 @@ use super::*;
 pub type MakeAgent<A> = dyn Fn(&TrainConfig, Layout) -> Result<A, LearnerError>;
 
 impl Trainer<ExpoFt> {
-    /// Opens a run directory for EXPO-FT (see [`Trainer::open_with`]).
+    /// Opens a run directory for EXPO-FT (see [`Trainer::open_with`]); a
+    /// run of another `algorithm` is refused by name.
     pub fn open(
         cfg: TrainConfig,
         out: &Path,
         resume: bool,
         progress: bool,
     ) -> Result<Self, LearnerError> {
-        Self::open_with(cfg, out, resume, progress, &|cfg, layout| {
-            let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
-            if let Some(d) = cfg.acting_device {
-                agent.set_acting_device(d.tch()?)?;
-            }
-            Ok(agent)
-        })
+        Self::open_with(cfg, out, resume, progress, &make_expo_ft)
+    }
+}
+
+impl Trainer<SacAgent> {
+    /// Opens a run directory for HIL-SERL or DSRL (`algorithm`).
+    pub fn open_sac(
+        cfg: TrainConfig,
+        out: &Path,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self, LearnerError> {
+        Self::open_with(cfg, out, resume, progress, &make_sac)
+    }
+}
+
+/// EXPO-FT's agent for a run whose `algorithm` is `expo-ft`.
+pub fn make_expo_ft(cfg: &TrainConfig, layout: Layout) -> Result<ExpoFt, LearnerError> {
+    if cfg.algorithm != Algorithm::ExpoFt {
+        return Err(LearnerError::Config(format!(
+            "this run's algorithm is {}: only `expo-ft train` and `expo-ft eval` run the \
+             baselines; `serve`, `act` and the Q-bias report are EXPO-FT's",
+            cfg.algorithm
+        )));
+    }
+    let mut agent = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, cfg.device.tch()?)?;
+    if let Some(d) = cfg.acting_device {
+        agent.set_acting_device(d.tch()?)?;
+    }
+    Ok(agent)
+}
+
+/// HIL-SERL's or DSRL's agent for a run of that `algorithm`.
+pub fn make_sac(cfg: &TrainConfig, layout: Layout) -> Result<SacAgent, LearnerError> {
+    if cfg.acting_device.is_some() {
+        return Err(LearnerError::Config(format!(
+            "acting_device is EXPO-FT's; {} acts on its learning device",
+            cfg.algorithm
+        )));
+    }
+    Ok(SacAgent::new(
+        cfg.algorithm,
+        cfg.agent.clone(),
+        cfg.sac.clone(),
+        layout,
+        cfg.seed,
+        cfg.device.tch()?,
+    )?)
+}
+
+/// The policy of a checkpoint, whichever method trained it, with the
+/// trainer state it was saved with (`expo-ft eval`).
+pub fn load_policy(
+    dir: &Path,
+    cfg: &TrainConfig,
+    layout: Layout,
+) -> Result<(Box<dyn Policy>, TrainerState), LearnerError> {
+    fn boxed<A: Agent>(
+        mut agent: A,
+        dir: &Path,
+    ) -> Result<(Box<dyn Policy>, TrainerState), LearnerError> {
+        let state = checkpoint::load(dir, &mut agent)?;
+        Ok((Box::new(agent), state))
+    }
+    match cfg.algorithm {
+        Algorithm::ExpoFt => boxed(make_expo_ft(cfg, layout)?, dir),
+        Algorithm::HilSerl | Algorithm::Dsrl => boxed(make_sac(cfg, layout)?, dir),
     }
 }
 

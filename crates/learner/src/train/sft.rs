@@ -150,8 +150,7 @@ impl<A: Agent> Trainer<A> {
             let batch = sample_batch(
                 &read(&self.buffer),
                 &spec,
-                SampleFrom::Demonstrations,
-                None,
+                Draw::From(SampleFrom::Demonstrations),
                 &cameras,
                 agent.rng(),
                 n,

@@ -32,6 +32,7 @@ struct Cli {
 pub enum Task {
     CubePick,
     Insert,
+    PoolShot,
 }
 
 impl Task {
@@ -39,6 +40,7 @@ impl Task {
         match self {
             Task::CubePick => "cube-pick",
             Task::Insert => "insert",
+            Task::PoolShot => "pool-shot",
         }
     }
 
@@ -50,6 +52,10 @@ impl Task {
                 expo_sim::InsertConfig::from_file(p)?,
             )?),
             (Task::Insert, None) => Box::new(expo_sim::Insert::new(Default::default())?),
+            (Task::PoolShot, Some(p)) => Box::new(expo_sim::PoolShot::new(
+                expo_sim::PoolShotConfig::from_file(p)?,
+            )?),
+            (Task::PoolShot, None) => Box::new(expo_sim::PoolShot::new(Default::default())?),
         })
     }
 }

@@ -164,7 +164,8 @@ pub fn act(args: &ActArgs) -> Result<()> {
     if cfg.gym.is_none() && task != args.task.name() {
         anyhow::bail!(
             "--task {} but the config trains on {task}: pass the server's config \
-             (configs/train-insert.toml for insert)",
+             (configs/train-insert.toml for insert, configs/train-pool-shot.toml for \
+             pool-shot)",
             args.task.name()
         );
     }

@@ -15,8 +15,12 @@ use expo_learner::suite::{plan, read_cell, write_report, Cell, Method};
 
 #[derive(Args)]
 pub struct SuiteArgs {
-    /// Tasks, comma-separated (cube-pick, insert).
-    #[arg(long, value_delimiter = ',', default_value = "cube-pick,insert")]
+    /// Tasks, comma-separated (cube-pick, insert, pool-shot).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "cube-pick,insert,pool-shot"
+    )]
     pub tasks: Vec<String>,
     /// Methods, comma-separated: expo-ft, sft, hg-dagger, hil-serl, dsrl,
     /// and the EXPO-FT ablations frozen-base, no-interventions,

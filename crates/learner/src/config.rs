@@ -5,7 +5,7 @@ use std::path::Path;
 
 use expo_algos::expo_ft::ExpoFtConfig;
 use expo_algos::{Algorithm, SacConfig};
-use expo_sim::{CubePickConfig, HumanConfig, InsertConfig};
+use expo_sim::{CubePickConfig, HumanConfig, InsertConfig, PoolShotConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::actor::ActorConfig;
@@ -50,6 +50,10 @@ pub struct TrainConfig {
     /// then unused; configs/train-insert.toml is its preset).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub insert: Option<InsertConfig>,
+    /// Train on the built-in pool-shot task instead of cube-pick (`[task]`
+    /// is then unused; configs/train-pool-shot.toml is its preset).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pool_shot: Option<PoolShotConfig>,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -246,6 +250,10 @@ impl TrainConfig {
             insert.image_size = 16;
             insert.time_limit = 24;
         }
+        if let Some(pool) = &mut cfg.pool_shot {
+            pool.image_size = 16;
+            pool.time_limit = 80;
+        }
         cfg.demos.episodes = 2;
         cfg.sft.steps = 3;
         cfg.online.steps = cfg.online.steps.min(200);
@@ -302,10 +310,23 @@ impl TrainConfig {
                 .validate()
                 .map_err(|e| LearnerError::Config(format!("insert: {e}")))?;
         }
-        if self.insert.is_some() && self.gym.is_some() {
-            return Err(LearnerError::Config(
-                "[insert] and [gym] each choose the task: give one of them".into(),
-            ));
+        if let Some(pool) = &self.pool_shot {
+            pool.validate()
+                .map_err(|e| LearnerError::Config(format!("pool_shot: {e}")))?;
+        }
+        let chosen: Vec<&str> = [
+            ("[insert]", self.insert.is_some()),
+            ("[pool_shot]", self.pool_shot.is_some()),
+            ("[gym]", self.gym.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(name, set)| set.then_some(name))
+        .collect();
+        if chosen.len() > 1 {
+            return Err(LearnerError::Config(format!(
+                "{} each choose the task: give one of them",
+                chosen.join(" and ")
+            )));
         }
         self.human
             .validate()
@@ -444,6 +465,23 @@ mod tests {
         both.insert = cfg.insert.clone();
         let err = both.validate().unwrap_err().to_string();
         assert!(err.contains("[insert] and [gym]"), "{err}");
+    }
+
+    #[test]
+    fn the_pool_shot_preset_is_the_papers_pool_shot_row() {
+        let cfg =
+            TrainConfig::from_toml(include_str!("../../../configs/train-pool-shot.toml")).unwrap();
+        let pool = cfg.pool_shot.as_ref().expect("a [pool_shot] task");
+        assert_eq!(pool, &expo_sim::PoolShotConfig::default());
+        assert_eq!(cfg.agent.edit_scale, 0.05);
+        assert_eq!((cfg.agent.replan, cfg.agent.horizon), (8, 8));
+        assert_eq!(cfg.online.schedule, Schedule::PerEpisode { rounds: 1 });
+        assert_eq!(cfg.online.steps, 10_000);
+        assert_eq!(crate::task::task_name(&cfg), "pool-shot");
+        let mut both = cfg.clone();
+        both.insert = Some(expo_sim::InsertConfig::default());
+        let err = both.validate().unwrap_err().to_string();
+        assert!(err.contains("[insert] and [pool_shot]"), "{err}");
     }
 
     #[test]

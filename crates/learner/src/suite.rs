@@ -26,6 +26,10 @@ pub const TASKS: &[(&str, &str)] = &[
         include_str!("../../../configs/train-cube-pick.toml"),
     ),
     ("insert", include_str!("../../../configs/train-insert.toml")),
+    (
+        "pool-shot",
+        include_str!("../../../configs/train-pool-shot.toml"),
+    ),
 ];
 
 /// A method of the comparison: EXPO-FT, a baseline or an ablation.
@@ -672,7 +676,7 @@ mod tests {
         assert_eq!(dsrl.agent.replan, base_cube.agent.replan);
         assert!(!Method::HilSerl.base_only() && !Method::Dsrl.base_only());
         let err = task_preset("pool").unwrap_err().to_string();
-        assert!(err.contains("cube-pick, insert"), "{err}");
+        assert!(err.contains("cube-pick, insert, pool-shot"), "{err}");
     }
 
     #[test]

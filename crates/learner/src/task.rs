@@ -10,7 +10,7 @@ use expo_core::{
     StepRecord, Transition,
 };
 use expo_gym::{GymConfig, GymEnv};
-use expo_sim::{CubePick, Insert, ScriptedTask};
+use expo_sim::{CubePick, Insert, PoolShot, ScriptedTask};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -250,13 +250,14 @@ pub fn shared_gym_env(cfg: &TrainConfig) -> Result<Option<SharedEnv>, LearnerErr
     Ok(Some(SharedEnv::new(Normalized::new(Box::new(env)))))
 }
 
-/// The run's built-in simulated task (cube-pick or insert); `None` for a
-/// gymnasium task.
+/// The run's built-in simulated task (cube-pick, insert or pool-shot);
+/// `None` for a gymnasium task.
 pub fn make_sim(cfg: &TrainConfig) -> Result<Option<Box<dyn ScriptedTask + Send>>, LearnerError> {
-    Ok(match (&cfg.gym, &cfg.insert) {
-        (Some(_), _) => None,
-        (None, Some(insert)) => Some(Box::new(Insert::new(insert.clone())?)),
-        (None, None) => Some(Box::new(CubePick::new(cfg.task.clone())?)),
+    Ok(match (&cfg.gym, &cfg.insert, &cfg.pool_shot) {
+        (Some(_), _, _) => None,
+        (None, Some(insert), _) => Some(Box::new(Insert::new(insert.clone())?)),
+        (None, None, Some(pool)) => Some(Box::new(PoolShot::new(pool.clone())?)),
+        (None, None, None) => Some(Box::new(CubePick::new(cfg.task.clone())?)),
     })
 }
 
@@ -277,10 +278,11 @@ pub fn make_env(cfg: &TrainConfig) -> Result<BoxEnv, LearnerError> {
 
 /// The task's name in the replay's header and episode metadata.
 pub fn task_name(cfg: &TrainConfig) -> String {
-    match (&cfg.gym, &cfg.insert) {
-        (Some(g), _) => g.bridge.env_id.clone(),
-        (None, Some(_)) => "insert".into(),
-        (None, None) => "cube-pick".into(),
+    match (&cfg.gym, &cfg.insert, &cfg.pool_shot) {
+        (Some(g), _, _) => g.bridge.env_id.clone(),
+        (None, Some(_), _) => "insert".into(),
+        (None, None, Some(_)) => "pool-shot".into(),
+        (None, None, None) => "cube-pick".into(),
     }
 }
 

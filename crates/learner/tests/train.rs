@@ -570,6 +570,83 @@ fn the_insert_task_trains_with_its_own_expert_and_human_and_resumes_bit_exactly(
 }
 
 #[test]
+fn the_pool_shot_task_trains_with_its_own_expert_and_resumes_bit_exactly() {
+    let mut cfg = tiny();
+    cfg.pool_shot = Some(expo_sim::PoolShotConfig {
+        image_size: 16,
+        time_limit: 80,
+        ..expo_sim::PoolShotConfig::default()
+    });
+    let dir = assert_round_trip_is_bit_exact(cfg.clone());
+    let _torch = torch_lock();
+    let mut t = Trainer::open(cfg, dir.path(), true, false).unwrap();
+    t.run(Limits { episodes: Some(4) }).unwrap();
+    let buffer = t.buffer();
+    let episodes = buffer.episodes();
+    assert!(episodes.iter().all(|e| e.meta.task == "pool-shot"));
+    assert!(episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .all(|s| s.action.as_slice().len() == 3 && s.observation.proprio.len() == 3));
+    let demos = demonstrations(&t);
+    assert!(!demos.is_empty() && demos.iter().all(|e| e.success()));
+}
+
+/// The tiny run of a SAC baseline (`algorithm`): both train, evaluate and
+/// resume bit-exactly through the generic trainer.
+fn sac_tiny(algorithm: expo_algos::Algorithm) -> TrainConfig {
+    let mut cfg = tiny();
+    cfg.algorithm = algorithm;
+    cfg.sac.utd = 2;
+    cfg.sac.actor.hidden = vec![16];
+    if algorithm == expo_algos::Algorithm::HilSerl {
+        cfg.sft.steps = 0;
+    }
+    cfg
+}
+
+#[test]
+fn the_sac_baselines_train_and_resume_bit_exactly() {
+    use expo_algos::{Algorithm, SacAgent};
+    for algorithm in [Algorithm::HilSerl, Algorithm::Dsrl] {
+        let cfg = sac_tiny(algorithm);
+        let _torch = torch_lock();
+        let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let whole = {
+            let mut t = Trainer::<SacAgent>::open_sac(cfg.clone(), a.path(), false, false).unwrap();
+            t.run(Limits::default()).unwrap()
+        };
+        let halves = {
+            let mut t = Trainer::<SacAgent>::open_sac(cfg.clone(), b.path(), false, false).unwrap();
+            t.run(Limits { episodes: Some(3) }).unwrap();
+            drop(t);
+            let mut t = Trainer::<SacAgent>::open_sac(cfg.clone(), b.path(), true, false).unwrap();
+            t.run(Limits::default()).unwrap()
+        };
+        assert!(whole.online_steps >= cfg.online.steps, "{algorithm}");
+        assert_eq!(whole.online_steps, halves.online_steps, "{algorithm}");
+        let read = |d: &std::path::Path| std::fs::read_to_string(d.join("evals.jsonl")).unwrap();
+        let strip = |s: String| {
+            s.lines()
+                .map(|l| l.split("\"wall_s\"").next().unwrap_or_default().to_string())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(strip(read(a.path())), strip(read(b.path())), "{algorithm}");
+        let metrics = std::fs::read_to_string(a.path().join("metrics.jsonl")).unwrap();
+        assert!(
+            metrics.contains("\"actor_loss\""),
+            "{algorithm}: rounds ran"
+        );
+        // EXPO-FT's opener refuses the run by name.
+        let err = Trainer::open(cfg.clone(), a.path(), true, false)
+            .err()
+            .expect("an EXPO-FT opener on a baseline's run")
+            .to_string();
+        assert!(err.contains(&format!("algorithm is {algorithm}")), "{err}");
+    }
+}
+
+#[test]
 fn update_rounds_start_after_the_warm_up_episodes_and_count_steps_from_there() {
     let _torch = torch_lock();
     for schedule in [

@@ -21,4 +21,4 @@ pub use pool_shot::{pool_success, PoolShot, PoolShotConfig, PoolState};
 pub use task::{expert_episode, scripted, ExpertPlan, ScriptedExpert, ScriptedTask};
 
 /// Names of the built-in tasks, for the CLI.
-pub const TASKS: &[&str] = &["cube-pick", "insert"];
+pub const TASKS: &[&str] = &["cube-pick", "insert", "pool-shot"];

@@ -12,10 +12,11 @@
 //! never touched the black ball. The episode ends once the cue ball has
 //! been struck and both balls have stopped or dropped.
 //!
-//! Work in progress: the scripted expert pockets the black ball from 50 of
-//! 50 starts without action noise but from 3 of 50 with noise 0.05 (the
-//! stroke is too sensitive to where the cue meets the ball), so the task is
-//! not yet in [`crate::TASKS`] nor offered by `expo-ft train`.
+//! The scripted expert (ghost-ball aim, a stroke speed from the distances
+//! and the cloth's damping) pockets the black ball from 50 of 50 starts
+//! with action noise 0, 0.05 and 0.1. Balls never sleep: a sleeping ball
+//! let the kinematic cue pass through it. `configs/train-pool-shot.toml`
+//! is the paper's Pool Shot preset.
 
 use std::collections::BTreeMap;
 use std::f32::consts::PI;
@@ -516,6 +517,10 @@ pub fn cue_camera(s: &PoolState) -> Camera {
 /// Proportional gains, 1/s.
 const GAIN_POS: f32 = 6.0;
 const GAIN_YAW: f32 = 6.0;
+/// How far off the aiming line (m) and off its heading (rad) a stroke under
+/// way may drift and still run on.
+const STROKE_ACROSS: f32 = 0.006;
+const STROKE_YAW: f32 = 0.04;
 
 impl ScriptedTask for PoolShot {
     /// Set the cue behind the cue ball on the aiming line, square to it,
@@ -542,7 +547,15 @@ impl ScriptedTask for PoolShot {
         let err = setup - s.grip;
         let along = err.dot(dir);
         let across = (err - dir * along).length();
-        let on_line = across < 0.003 && yaw_err.abs() < 0.02;
+        // Square to the line before the stroke; once the stroke is under
+        // way (the grip 4 mm past the set-up point), a looser tolerance
+        // lets it run on through the action noise rather than turn back
+        // with the tip at the ball (a weak nudge ends the shot).
+        let on_line = if along < -0.004 {
+            across < STROKE_ACROSS && yaw_err.abs() < STROKE_YAW
+        } else {
+            across < 0.005 && yaw_err.abs() < 0.035
+        };
         if near && !on_line {
             let d = s.cue_dir();
             return ExpertPlan {
@@ -723,10 +736,13 @@ fn build_world(cfg: &PoolShotConfig, s: &PoolState) -> (PhysicsWorld, Handles) {
     }
     let ball = |world: &mut PhysicsWorld, p: Vec3| {
         world.insert(
+            // Never asleep: a sleeping ball lets the kinematic cue pass
+            // through it without a push.
             RigidBodyBuilder::dynamic()
                 .translation(p)
                 .linear_damping(cfg.damping)
-                .lock_rotations(),
+                .lock_rotations()
+                .can_sleep(false),
             ColliderBuilder::ball(cfg.ball_radius)
                 .density(1700.0)
                 .friction(0.0)

@@ -1,7 +1,8 @@
 //! The pool-shot task: its expert, its success rule and its physics.
 
-use expo_core::{EpisodeKind, EpisodeMeta};
-use expo_sim::{expert_episode, PoolShot, PoolShotConfig, ScriptedExpert};
+use expo_core::{Action, Env, EpisodeKind, EpisodeMeta};
+use expo_sim::{expert_episode, pool_success, PoolShot, PoolShotConfig, PoolState, ScriptedExpert};
+use rapier3d::glamx::Vec3;
 
 fn env() -> PoolShot {
     PoolShot::new(PoolShotConfig {
@@ -21,11 +22,12 @@ fn meta(seed: u64) -> EpisodeMeta {
     }
 }
 
-/// Noise-free only for now: with action noise the stroke still misses
-/// (3/50 at noise 0.05), so the task is not yet offered for training.
+/// With the demonstrations' noise (0.1), the human's (0.05) and none. (With
+/// balls allowed to sleep, as rapier's default is, the cue passed through
+/// the resting white ball and this scored 0 of 50: every shot a foul.)
 #[test]
-fn the_noise_free_expert_pockets_the_black_ball_from_at_least_95_of_50_starts() {
-    for noise in [0.0] {
+fn the_expert_pockets_the_black_ball_from_at_least_95_of_50_starts() {
+    for noise in [0.0, 0.05, 0.1] {
         let mut env = env();
         let mut wins = 0;
         let mut lengths = Vec::new();
@@ -47,4 +49,153 @@ fn the_noise_free_expert_pockets_the_black_ball_from_at_least_95_of_50_starts() 
         }
         assert!(wins >= 48, "noise {noise}: the expert pocketed {wins}/50");
     }
+}
+
+fn act(vx: f32, vy: f32, yaw: f32) -> Action {
+    Action::new(vec![vx, vy, yaw])
+}
+
+/// Strokes the cue along its own heading at `speed` (action units) for
+/// `ticks`, then waits until the episode ends; returns the last transition.
+fn stroke(env: &mut PoolShot, speed: f32, ticks: u32) -> expo_core::Transition {
+    let d = env.state().cue_dir();
+    let mut last = None;
+    for tick in 0..200 {
+        let a = if tick < ticks {
+            act(d.x * speed, d.y * speed, 0.0)
+        } else {
+            act(0.0, 0.0, 0.0)
+        };
+        let t = env.step(&a).unwrap();
+        let done = t.terminated || t.truncated;
+        last = Some(t);
+        if done {
+            break;
+        }
+    }
+    last.unwrap()
+}
+
+/// The cue square behind the white ball on the expert's aiming line.
+fn set_up(env: &mut PoolShot, seed: u64) {
+    env.reset(seed).unwrap();
+    let (setup, dir) = env.aim();
+    let s = *env.state();
+    env.set_state(PoolState {
+        grip: setup,
+        yaw: dir.y.atan2(dir.x),
+        ..s
+    });
+}
+
+#[test]
+fn the_success_rule_fails_a_foul_a_pocketed_white_and_a_short_shot() {
+    let base = PoolState {
+        grip: Vec3::ZERO,
+        yaw: 0.0,
+        white: Vec3::ZERO,
+        black: Vec3::ZERO,
+        white_pocketed: false,
+        black_pocketed: true,
+        struck: true,
+        shot: true,
+        foul: false,
+    };
+    assert!(pool_success(&base));
+    assert!(!pool_success(&PoolState { foul: true, ..base }));
+    assert!(!pool_success(&PoolState {
+        white_pocketed: true,
+        ..base
+    }));
+    assert!(!pool_success(&PoolState {
+        black_pocketed: false,
+        ..base
+    }));
+    // In the physics: a stroke far too soft leaves the black ball short.
+    let mut env = env();
+    set_up(&mut env, 5);
+    let t = stroke(&mut env, 0.25, 3);
+    let s = *env.state();
+    assert!(t.terminated && !t.success, "{s:?}");
+    assert!(s.shot && !s.black_pocketed, "{s:?}");
+    // The expert's speed from the same set-up pockets it.
+    set_up(&mut env, 5);
+    let v = env.stroke_speed() / env.config().max_speed;
+    let t = stroke(&mut env, v, 3);
+    assert!(t.success, "{:?}", env.state());
+}
+
+#[test]
+fn the_cue_on_the_black_ball_is_a_foul_that_ends_the_episode() {
+    let mut env = env();
+    env.reset(2).unwrap();
+    let s = *env.state();
+    // The cue's tip 3 cm from the black ball, square to the line from the
+    // white ball (so the white ball is not in its way), pointing at it.
+    let line = (s.black - s.white).normalize();
+    let dir = Vec3::new(-line.y, line.x, 0.0);
+    let tip_at = s.black - dir * (env.config().ball_radius + 0.03);
+    env.set_state(PoolState {
+        grip: tip_at - dir * 0.08,
+        yaw: dir.y.atan2(dir.x),
+        ..s
+    });
+    let t = stroke(&mut env, 0.6, 3);
+    assert!(env.state().foul, "{:?}", env.state());
+    assert!(t.terminated && !t.success);
+}
+
+#[test]
+fn a_ball_faster_than_pocket_speed_rattles_out() {
+    // The expert's stroke sends the black ball in at about half of
+    // pocket_speed; with pocket_speed a quarter as high, it runs on.
+    for (pocket_speed, pockets) in [(0.6, true), (0.15, false)] {
+        let mut env = PoolShot::new(PoolShotConfig {
+            render: false,
+            pocket_speed,
+            ..PoolShotConfig::default()
+        })
+        .unwrap();
+        set_up(&mut env, 7);
+        // The default's stroke (its speed is worked out for pocket_speed 0.6).
+        let speed = {
+            let mut default = PoolShot::new(PoolShotConfig {
+                render: false,
+                ..PoolShotConfig::default()
+            })
+            .unwrap();
+            set_up(&mut default, 7);
+            default.stroke_speed() / default.config().max_speed
+        };
+        let t = stroke(&mut env, speed, 3);
+        let s = *env.state();
+        assert_eq!(
+            s.black_pocketed, pockets,
+            "pocket_speed {pocket_speed}: {s:?}"
+        );
+        assert_eq!(t.success, pockets);
+    }
+}
+
+#[test]
+fn seeded_resets_repeat_and_put_the_black_ball_on_its_line() {
+    let mut env = env();
+    let c = env.config().clone();
+    let mut seen = Vec::new();
+    for seed in 0..20 {
+        env.reset(seed).unwrap();
+        let b = env.state().black;
+        let (dx, dy) = (b.x - c.black_line_mid[0], b.y - c.black_line_mid[1]);
+        let along = dx * c.black_line_dir[0] + dy * c.black_line_dir[1];
+        let off = (dx - along * c.black_line_dir[0]).hypot(dy - along * c.black_line_dir[1]);
+        assert!(off < 1e-5 && along.abs() <= c.black_line_half, "{b:?}");
+        seen.push(along);
+    }
+    env.reset(4).unwrap();
+    let again = env.state().black;
+    env.reset(4).unwrap();
+    assert_eq!(env.state().black, again);
+    let spread = seen.iter().cloned().fold(f32::MIN, f32::max)
+        - seen.iter().cloned().fold(f32::MAX, f32::min);
+    assert!(spread > c.black_line_half, "starts vary: {seen:?}");
 }

@@ -152,7 +152,7 @@ pub fn sac_target(
 ) -> Tensor {
     let mut v = next_q.min_dim(0, false).0;
     if backup_entropy {
-        v = v - next_log_prob * alpha;
+        v -= next_log_prob * alpha;
     }
     td_target(reward, discount, done, &v)
 }

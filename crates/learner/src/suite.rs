@@ -356,9 +356,10 @@ pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
         .sum::<f64>()
         .round();
     let cfg = cell.config(None, false)?;
-    let control_hz = match &cfg.insert {
-        Some(i) => f64::from(i.control_hz),
-        None => f64::from(cfg.task.control_hz),
+    let control_hz = match (&cfg.insert, &cfg.pool_shot) {
+        (Some(i), _) => f64::from(i.control_hz),
+        (None, Some(p)) => f64::from(p.control_hz),
+        (None, None) => f64::from(cfg.task.control_hz),
     };
     Ok(CellResult {
         task: cell.task.clone(),

@@ -1002,6 +1002,35 @@ mod tests {
     }
 
     #[test]
+    fn hil_serls_actor_climbs_its_critic_on_a_bandit() {
+        // One-step episodes (done): reward 1 - mean((a - 0.5)^2) for
+        // uniform random chunks. The critic learns it; the actor's mode
+        // must end near 0.5 in every value (a sign slip in the actor or
+        // critic loss sends it to the wrong end).
+        let mut agent = tiny(Algorithm::HilSerl);
+        agent.cfg.lr = 3e-3;
+        for (_, opt) in agent.optimizers_mut() {
+            opt.lr = 3e-3;
+        }
+        let f = (Kind::Float, Device::Cpu);
+        let mut draw = |n: i64| {
+            let mut b = batch(n);
+            b.actions = Tensor::rand([n, 4], f) * 2.0 - 1.0;
+            b.reward = 1.0 - (&b.actions - 0.5).square().mean_dim(1, false, Kind::Float);
+            b.done = Tensor::ones([n], f);
+            b
+        };
+        for _ in 0..250 {
+            agent.update(&mut |_, _, _| Ok(draw(32))).unwrap();
+        }
+        let mode = agent.act_eval(&observation(0.3)).unwrap().chunk;
+        assert!(
+            mode.iter().all(|a| (a - 0.5).abs() < 0.2),
+            "the actor's mode {mode:?}, the best chunk is 0.5 everywhere"
+        );
+    }
+
+    #[test]
     fn a_published_copy_acts_as_the_agent_and_follows_its_rounds() {
         for method in [Algorithm::HilSerl, Algorithm::Dsrl] {
             let mut agent = tiny(method);

@@ -26,14 +26,17 @@ command -v "$python" >/dev/null || { echo "setup: python3 with pip is needed to 
 # FFmpeg's libraries (LeRobot's MP4 video features, crates/lerobot's `video`
 # feature) and libclang (the binding generates its declarations at build
 # time), from Debian's packages; the decoders for AV1 (dav1d) and H.264 come
-# with libavcodec.
-debs="libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config"
+# with libavcodec. Gloo's headers (libgloo-dev): PyTorch's wheel ships
+# libtorch's Gloo process group but not the headers its declaration needs
+# (crates/dist builds against them; the library itself is libtorch's).
+debs="libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config libgloo-dev"
 have_ffmpeg() {
   command -v pkg-config >/dev/null && pkg-config --exists libavcodec libavformat libavutil libswscale &&
-    ls /usr/lib/llvm-*/lib/libclang*.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1
+    ls /usr/lib/llvm-*/lib/libclang*.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 &&
+    { [ -n "${GLOO_INCLUDE:-}" ] || [ -f /usr/include/gloo/algorithm.h ]; }
 }
 if ! have_ffmpeg; then
-  echo "setup: installing FFmpeg's development libraries and libclang ($debs) from Debian's packages" >&2
+  echo "setup: installing FFmpeg's development libraries, libclang and Gloo's headers ($debs) from Debian's packages" >&2
   sudo=""
   [ "$(id -u)" = 0 ] || sudo=sudo
   if command -v apt-get >/dev/null && { [ -z "$sudo" ] || command -v sudo >/dev/null; }; then
@@ -41,7 +44,7 @@ if ! have_ffmpeg; then
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends $debs >&2
   fi
   have_ffmpeg || {
-    echo "setup: FFmpeg's libraries (libavcodec, libavformat, libavutil, libswscale, with pkg-config files) and libclang are needed; on Debian or Ubuntu: apt-get install $debs" >&2
+    echo "setup: FFmpeg's libraries (libavcodec, libavformat, libavutil, libswscale, with pkg-config files), libclang and Gloo's headers are needed; on Debian or Ubuntu: apt-get install $debs" >&2
     exit 1
   }
 fi

@@ -4,7 +4,9 @@
 //! checks against libtorch's own.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
+use expo_dist::ProcessGroup;
 use tch::{nn::VarStore, Tensor};
 
 use crate::AgentError;
@@ -19,6 +21,9 @@ pub struct Adam {
     params: Vec<(String, Tensor)>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
+    /// Data-parallel learning: every step first replaces the gradients by
+    /// their mean over the group's ranks.
+    sync: Option<Arc<ProcessGroup>>,
 }
 
 impl Adam {
@@ -42,7 +47,19 @@ impl Adam {
             params,
             m,
             v,
+            sync: None,
         }
+    }
+
+    /// Makes every later step average the gradients over `group`'s ranks
+    /// first (data-parallel learning), or not (`None`).
+    pub fn set_sync(&mut self, group: Option<Arc<ProcessGroup>>) {
+        self.sync = group;
+    }
+
+    /// The variables this optimiser updates, by name.
+    pub fn params(&self) -> &[(String, Tensor)] {
+        &self.params
     }
 
     pub fn steps(&self) -> u64 {
@@ -50,10 +67,10 @@ impl Adam {
     }
 
     /// Zeroes gradients, back-propagates `loss`, applies one update.
-    pub fn backward_step(&mut self, loss: &Tensor) {
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<(), AgentError> {
         self.zero_grad();
         loss.backward();
-        self.step();
+        self.step()
     }
 
     /// Zeroes the variables' gradients (before a back-propagation that
@@ -67,8 +84,18 @@ impl Adam {
         }
     }
 
-    /// One update from the gradients the variables hold.
-    pub fn step(&mut self) {
+    /// One update from the gradients the variables hold (averaged over the
+    /// ranks first where [`Self::set_sync`] gave a group).
+    pub fn step(&mut self) -> Result<(), AgentError> {
+        if let Some(group) = &self.sync {
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|(_, p)| p.grad())
+                .filter(|g| g.defined())
+                .collect();
+            group.all_reduce_mean(&grads)?;
+        }
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
@@ -94,6 +121,7 @@ impl Adam {
                 let _ = p.addcdiv_(&self.m[k], &d);
             }
         });
+        Ok(())
     }
 
     /// Moment buffers by name (`m.<var>`, `v.<var>`) plus the step count.
@@ -148,7 +176,7 @@ mod tests {
         let p = vs.root().var("p", &[2], nn::Init::Const(1.0));
         let mut adam = Adam::new(&vs, 0.1);
         let w = Tensor::from_slice(&[1.0f32, -3.0]);
-        adam.backward_step(&(&p * &w).sum(Kind::Float));
+        adam.backward_step(&(&p * &w).sum(Kind::Float)).unwrap();
         let got: Vec<f32> = Vec::try_from(&p.detach()).unwrap();
         assert!((got[0] - 0.9).abs() < 1e-6, "{got:?}");
         assert!((got[1] - 1.1).abs() < 1e-6, "{got:?}");
@@ -179,7 +207,7 @@ mod tests {
             if ours {
                 let mut opt = Adam::new(&vs, 1e-2);
                 for _ in 0..5 {
-                    opt.backward_step(&loss(&lin));
+                    opt.backward_step(&loss(&lin)).unwrap();
                 }
             } else {
                 let mut opt = nn::Adam::default().build(&vs, 1e-2).unwrap();
@@ -200,7 +228,7 @@ mod tests {
         let vs = VarStore::new(Device::Cpu);
         let p = vs.root().var("p", &[3], nn::Init::Const(1.0));
         let mut adam = Adam::new(&vs, 0.1);
-        adam.backward_step(&p.square().sum(Kind::Float));
+        adam.backward_step(&p.square().sum(Kind::Float)).unwrap();
         let (state, step) = adam.state();
         let copy: BTreeMap<String, Tensor> =
             state.iter().map(|(k, t)| (k.clone(), t.copy())).collect();

@@ -692,6 +692,10 @@ pub struct ExpoFt {
     alpha_opt: Adam,
     base_opt: Adam,
     rng: ChaCha8Rng,
+    /// Data-parallel learning ([`ExpoFt::join_group`]): this rank's own
+    /// stream for drawing minibatches (the shared `rng` keeps every other
+    /// choice the same on all ranks).
+    batch_rng: Option<ChaCha8Rng>,
     updates: u64,
     timings: RoundTimings,
     decision_timings: DecisionTimings,
@@ -763,6 +767,7 @@ impl ExpoFt {
             alpha_opt,
             base_opt,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xa6e7),
+            batch_rng: None,
             updates: 0,
             timings: RoundTimings::default(),
             decision_timings: DecisionTimings::default(),
@@ -916,8 +921,8 @@ impl ExpoFt {
         loss.backward();
         self.timings.critic_backward += ms_since(t);
         let t = std::time::Instant::now();
-        self.encoder_opt.step();
-        self.critic_opt.step();
+        self.encoder_opt.step()?;
+        self.critic_opt.step()?;
         polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau_critic)?;
         self.timings.critic_optimiser += ms_since(t);
         let info = UpdateInfo {
@@ -935,7 +940,7 @@ impl ExpoFt {
     fn base_step(&mut self, obs: &ObsTensors, chunks: &Tensor) -> Result<f64, AgentError> {
         self.base_opt.zero_grad();
         let loss = self.base.backward_loss(obs, chunks)?;
-        self.base_opt.step();
+        self.base_opt.step()?;
         Ok(loss)
     }
 
@@ -954,13 +959,13 @@ impl ExpoFt {
         let q = q_values(&self.critic.q, &features, &edited)?.mean_dim(0, false, Kind::Float);
         let alpha = self.temperature.alpha().detach();
         let loss = (&alpha * &log_prob - q).mean(Kind::Float);
-        self.edit_opt.backward_step(&loss);
+        self.edit_opt.backward_step(&loss)?;
         let entropy = (-log_prob).detach();
         let target_entropy = self
             .cfg
             .target_entropy(self.layout.chunk_dim(self.cfg.replan));
         let alpha_loss = self.temperature.loss(&entropy, target_entropy)?;
-        self.alpha_opt.backward_step(&alpha_loss);
+        self.alpha_opt.backward_step(&alpha_loss)?;
         Ok((
             loss.double_value(&[]),
             self.temperature.value(),
@@ -986,8 +991,9 @@ impl ExpoFt {
         let mut last = None;
         for _ in 0..self.cfg.utd {
             let t = std::time::Instant::now();
-            let batch = sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Critic)?
-                .to_device(self.device);
+            let rng = self.batch_rng.as_mut().unwrap_or(&mut self.rng);
+            let batch =
+                sample(rng, self.cfg.batch_size, BatchPurpose::Critic)?.to_device(self.device);
             self.timings.assembly += ms_since(t);
             let (info, obs) = self.critic_step(&batch)?;
             sums.critic_loss += info.critic_loss;
@@ -1038,8 +1044,8 @@ impl ExpoFt {
         F: FnMut(&mut ChaCha8Rng, usize, BatchPurpose) -> Result<ChunkBatch, AgentError>,
     {
         let t = std::time::Instant::now();
-        let b =
-            sample(&mut self.rng, self.cfg.batch_size, BatchPurpose::Base)?.to_device(self.device);
+        let rng = self.batch_rng.as_mut().unwrap_or(&mut self.rng);
+        let b = sample(rng, self.cfg.batch_size, BatchPurpose::Base)?.to_device(self.device);
         self.timings.assembly += ms_since(t);
         let t = std::time::Instant::now();
         let obs = b.obs.augmented(&self.cfg.augment);
@@ -1075,7 +1081,7 @@ impl ExpoFt {
         let obs = batch.obs.augmented(&self.cfg.augment);
         self.base_opt.zero_grad();
         let loss = self.base.backward_loss(&obs, &batch.base_actions)?;
-        self.base_opt.step();
+        self.base_opt.step()?;
         Ok(loss)
     }
 
@@ -1146,6 +1152,44 @@ impl ExpoFt {
             &self.critic_target_vs,
             &self.edit_vs,
         ]
+    }
+
+    /// Data-parallel learning over `group` (one process per rank, every
+    /// rank built with the same config and seed): every network becomes
+    /// rank 0's, each optimiser averages its gradients over the ranks
+    /// before every step, and the minibatches come from a stream of this
+    /// rank's own (seeded by `seed` and the rank), so the ranks learn from
+    /// different samples while the algorithm's other draws (target members,
+    /// libtorch's generator) stay alike. An update round on R ranks of
+    /// batch B is then one of batch R x B. Rounds of all ranks must be
+    /// called in step: a rank that stops makes the others' next collective
+    /// fail after the group's timeout.
+    pub fn join_group(
+        &mut self,
+        group: Arc<expo_dist::ProcessGroup>,
+        seed: u64,
+    ) -> Result<(), AgentError> {
+        // The frozen base weights (pi0.5) come from the same file on every
+        // rank: only what trains, and the targets, cross.
+        // By name: a store's map has its own order in every process.
+        for (name, vs) in self.var_stores() {
+            let mut vars: Vec<(String, Tensor)> = vs
+                .variables()
+                .into_iter()
+                .filter(|(k, _)| name != "base" || !self.frozen.contains(k))
+                .collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            let vars: Vec<Tensor> = vars.into_iter().map(|(_, t)| t).collect();
+            group.broadcast(&vars, 0)?;
+        }
+        for (_, opt) in self.optimizers_mut() {
+            opt.set_sync(Some(group.clone()));
+        }
+        let rank = group.rank() as u64;
+        self.batch_rng = Some(ChaCha8Rng::seed_from_u64(
+            seed ^ 0x5eed_ba7c ^ rank.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        ));
+        Ok(())
     }
 
     /// Every network, by file stem, for checkpoints.

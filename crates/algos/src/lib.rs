@@ -26,6 +26,10 @@ pub enum AgentError {
     Buffer(#[from] expo_replay::BufferError),
     #[error(transparent)]
     Spec(#[from] expo_core::SpecError),
+    /// A collective of data-parallel learning failed (a rank gone, a
+    /// timeout).
+    #[error(transparent)]
+    Dist(#[from] expo_dist::DistError),
     /// The networks produced NaN or infinite values where a robot would
     /// act on them (a diverged run, a damaged checkpoint): nothing is sent.
     #[error("non-finite output: {0}")]

@@ -507,8 +507,8 @@ impl SacAgent {
         self.encoder_opt.zero_grad();
         self.critic_opt.zero_grad();
         loss.backward();
-        self.encoder_opt.step();
-        self.critic_opt.step();
+        self.encoder_opt.step()?;
+        self.critic_opt.step()?;
         polyak_update(
             &self.critic_target_vs,
             &self.nets.critic_vs,
@@ -526,7 +526,7 @@ impl SacAgent {
                 })?;
                 let noise_qs = q_values(noise_q, &features, &w)?;
                 let l = distill_loss(&noise_qs, &action_q);
-                opt.backward_step(&l);
+                opt.backward_step(&l)?;
                 l.double_value(&[])
             }
             _ => f64::NAN,
@@ -552,13 +552,13 @@ impl SacAgent {
         };
         let alpha = self.temperature.alpha();
         let loss = actor_loss(&q, &log_prob, &alpha);
-        self.actor_opt.backward_step(&loss);
+        self.actor_opt.backward_step(&loss)?;
         let entropy = (-log_prob).detach();
         let target = self
             .sac
             .target_entropy_for(actor_dim(self.method, &self.cfg, &self.layout));
         let alpha_loss = self.temperature.loss(&entropy, target)?;
-        self.alpha_opt.backward_step(&alpha_loss);
+        self.alpha_opt.backward_step(&alpha_loss)?;
         Ok([
             loss.double_value(&[]),
             self.temperature.value(),
@@ -620,7 +620,7 @@ impl SacAgent {
         let features = base.encode(&obs.images, &obs.proprio)?;
         let loss = base.loss_sampled(&features, &batch.base_actions)?;
         loss.backward();
-        opt.step();
+        opt.step()?;
         Ok(loss.double_value(&[]))
     }
 
@@ -1013,7 +1013,7 @@ mod tests {
             opt.lr = 3e-3;
         }
         let f = (Kind::Float, Device::Cpu);
-        let mut draw = |n: i64| {
+        let draw = |n: i64| {
             let mut b = batch(n);
             b.actions = Tensor::rand([n, 4], f) * 2.0 - 1.0;
             b.reward = 1.0 - (&b.actions - 0.5).square().mean_dim(1, false, Kind::Float);

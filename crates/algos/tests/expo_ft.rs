@@ -497,3 +497,93 @@ fn a_frozen_base_takes_no_base_step_and_an_empty_imitation_round_is_refused() {
     let err = cfg.validate().unwrap_err().to_string();
     assert!(err.contains("imitation_only needs base_steps"), "{err}");
 }
+
+/// Every network's weights, flattened, by store and variable name.
+fn all_weights(agent: &ExpoFt) -> Vec<(String, Vec<f32>)> {
+    let mut out = Vec::new();
+    for (store, vs) in agent.var_stores() {
+        let mut vars: Vec<_> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, t) in vars {
+            let v = Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap();
+            out.push((format!("{store}/{name}"), v));
+        }
+    }
+    out
+}
+
+/// Two update rounds on `world` ranks (threads), each rank on batches of
+/// its own; `sync` joins them into one Gloo group.
+fn rounds_on_ranks(world: usize, sync: bool) -> Vec<Vec<(String, Vec<f32>)>> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    std::thread::scope(|s| {
+        let ranks: Vec<_> = (0..world)
+            .map(|rank| {
+                s.spawn(move || {
+                    // Rank 1 starts from other weights: joining makes them rank 0's.
+                    let seed = if sync { 0 } else { rank as u64 };
+                    let mut agent =
+                        ExpoFt::new(tiny_config(), tiny_layout(), seed, Device::Cpu).unwrap();
+                    if sync {
+                        let r = expo_dist::Rendezvous {
+                            addr: "127.0.0.1".into(),
+                            port,
+                            rank,
+                            world,
+                        };
+                        let group =
+                            expo_dist::ProcessGroup::new(&r, std::time::Duration::from_secs(30))
+                                .unwrap();
+                        agent.join_group(std::sync::Arc::new(group), 0).unwrap();
+                    }
+                    for _ in 0..2 {
+                        // Each rank's batches differ (fresh random images).
+                        agent.update(|_, n, _| Ok(tiny_batch(n))).unwrap();
+                    }
+                    all_weights(&agent)
+                })
+            })
+            .collect();
+        ranks.into_iter().map(|h| h.join().unwrap()).collect()
+    })
+}
+
+#[test]
+fn data_parallel_ranks_keep_one_set_of_weights_through_every_optimiser() {
+    let _t = torch_lock();
+    let initial = {
+        let agent = ExpoFt::new(tiny_config(), tiny_layout(), 0, Device::Cpu).unwrap();
+        all_weights(&agent)
+    };
+    let synced = rounds_on_ranks(2, true);
+    assert_eq!(synced[0].len(), initial.len());
+    for ((name, a), (_, b)) in synced[0].iter().zip(&synced[1]) {
+        assert_eq!(a, b, "{name} differs between the ranks");
+    }
+    // Every trained store moved (the temperature and the edit policy too).
+    for store in [
+        "encoder",
+        "critic",
+        "critic_target",
+        "edit",
+        "temperature",
+        "base",
+    ] {
+        let moved = synced[0]
+            .iter()
+            .zip(&initial)
+            .filter(|((n, _), _)| n.starts_with(&format!("{store}/")))
+            .any(|((_, a), (_, b))| a != b);
+        assert!(moved, "{store} did not train");
+    }
+    // Without the group the same two ranks drift apart.
+    let apart = rounds_on_ranks(2, false);
+    assert!(apart[0]
+        .iter()
+        .zip(&apart[1])
+        .any(|((_, a), (_, b))| a != b));
+}

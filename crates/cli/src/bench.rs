@@ -198,7 +198,16 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     let spec = agent_cfg.chunk_spec();
     let cameras = layout.cameras.clone();
     let mut agent = ExpoFt::new(agent_cfg.clone(), layout, 0, tch::Device::Cpu)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    // Under torchrun's variables (WORLD_SIZE, RANK, MASTER_ADDR,
+    // MASTER_PORT) the ranks learn data-parallel over a Gloo group: each
+    // round is one of batch WORLD_SIZE x 64.
+    let rendezvous = expo_dist::Rendezvous::from_env()?;
+    if let Some(r) = &rendezvous {
+        let group = expo_dist::ProcessGroup::new(r, std::time::Duration::from_secs(600))?;
+        agent.join_group(std::sync::Arc::new(group), 0)?;
+    }
+    let mut rng =
+        rand_chacha::ChaCha8Rng::seed_from_u64(rendezvous.as_ref().map_or(0, |r| r.rank as u64));
     let batch = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| {
         let starts = buffer.sample_starts(n, SampleFrom::All, rng)?;
         let ts = starts
@@ -256,6 +265,13 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         size = args.image_size,
         threads = tch::get_num_threads(),
     );
+    if let Some(r) = &rendezvous {
+        println!(
+            "  data-parallel rank {} of {} (Gloo, {}:{}): every figure below is this rank's; \
+             a round's batch is {} x {n}",
+            r.rank, r.world, r.addr, r.port, r.world
+        );
+    }
     println!("  batch assembly (64 chunk transitions -> tensors): {assemble:>8.1} ms");
     println!("  SFT step (flow-matching, batch 64):               {sft:>8.1} ms");
     println!(

@@ -46,6 +46,12 @@ pub struct SuiteArgs {
     /// libtorch threads of each cell.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// A directory kept in git (e.g. docs/suite): each finished cell's
+    /// config, final evaluation and logs are copied there, cells it holds
+    /// are restored from it rather than run again, and the report is
+    /// written there too. A suite goes on across machines this way.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Write the report from the finished cells only; run nothing.
     #[arg(long)]
     pub report_only: bool,
@@ -72,6 +78,18 @@ pub fn suite(args: &SuiteArgs) -> Result<()> {
             .with_context(|| format!("{}/{}/s{}", cell.task, cell.method, cell.seed))?;
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("create {}", args.out.display()))?;
+    if let Some(record) = &args.record {
+        let mut restored = 0;
+        for cell in &cells {
+            restored += usize::from(cell.restore_record(record)?);
+        }
+        if restored > 0 {
+            println!(
+                "suite: {restored} finished cell(s) restored from {}",
+                record.display()
+            );
+        }
+    }
     let todo: VecDeque<&Cell> = cells.iter().filter(|c| !c.finished()).collect();
     println!(
         "suite: {} cells ({} finished, {} to run), {} at a time, {} libtorch thread(s) each, in {}",
@@ -99,13 +117,23 @@ pub fn suite(args: &SuiteArgs) -> Result<()> {
             .map(|b| format!(" --budget {b}"))
             .unwrap_or_default(),
         args.trials
-    ) + if args.smoke { " --smoke" } else { "" };
-    write_report(&args.out, &results, &command)?;
-    println!(
-        "report of {} finished cells: {}/results.md, results.csv, <task>.png",
-        results.len(),
-        args.out.display()
-    );
+    ) + if args.smoke { " --smoke" } else { "" }
+        + &args
+            .record
+            .as_ref()
+            .map(|r| format!(" --record {}", r.display()))
+            .unwrap_or_default();
+    let mut reports = vec![&args.out];
+    reports.extend(&args.record);
+    for dir in reports {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+        write_report(dir, &results, &command)?;
+        println!(
+            "report of {} finished cells: {}/results.md, results.csv, <task>.png",
+            results.len(),
+            dir.display()
+        );
+    }
     if results.len() < cells.len() {
         bail!(
             "{} of {} cells are not finished (see each cell's train.log); run the same \
@@ -225,6 +253,9 @@ fn run_cell(exe: &std::path::Path, args: &SuiteArgs, cell: &Cell) -> Result<Stri
             out.status,
             cell.dir.join("eval.log").display()
         );
+    }
+    if let Some(record) = &args.record {
+        cell.save_record(record)?;
     }
     let text = String::from_utf8_lossy(&out.stdout);
     Ok(text.lines().next().unwrap_or_default().to_string())

@@ -328,6 +328,7 @@ fn demos_go_out_to_lerobot_and_back_and_a_live_run_is_not_written() {
 fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("suite");
+    let record = tmp.path().join("record");
     let args = [
         "suite",
         "--tasks",
@@ -345,6 +346,8 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         "--smoke",
         "--out",
         out.to_str().unwrap(),
+        "--record",
+        record.to_str().unwrap(),
     ];
     let (ok, text) = expo_ft(&args);
     assert!(ok, "{text}");
@@ -364,6 +367,24 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     let (ok, text) = expo_ft(&args);
     assert!(ok, "{text}");
     assert!(text.contains("3 finished, 0 to run"), "{text}");
+    // On another machine (a fresh --out) the record restores the finished
+    // cells: nothing runs and the report is the same.
+    let fresh = tmp.path().join("fresh");
+    let mut again = args.to_vec();
+    let at = again.iter().position(|a| *a == "--out").unwrap() + 1;
+    again[at] = fresh.to_str().unwrap();
+    let (ok, text) = expo_ft(&again);
+    assert!(ok, "{text}");
+    assert!(text.contains("3 finished cell(s) restored"), "{text}");
+    assert!(text.contains("3 finished, 0 to run"), "{text}");
+    assert_eq!(
+        std::fs::read_to_string(fresh.join("results.csv")).unwrap(),
+        csv
+    );
+    assert_eq!(
+        std::fs::read_to_string(record.join("results.csv")).unwrap(),
+        csv
+    );
     let (ok, text) = expo_ft(&[
         "suite",
         "--methods",

@@ -235,6 +235,78 @@ impl Cell {
     }
 }
 
+/// What a finished cell's record holds, relative to its directory: its
+/// config, its final evaluation and the two logs the report reads (a few
+/// hundred KB, small enough to commit, so a suite goes on across machines).
+pub const RECORD_FILES: &[&str] = &[
+    "config.toml",
+    "final-eval.json",
+    "run/evals.jsonl",
+    "run/metrics.jsonl",
+];
+
+impl Cell {
+    /// The cell's directory under a record root (`<record>/<task>/<method>/s<seed>`).
+    pub fn record_dir(&self, record: &Path) -> PathBuf {
+        record
+            .join(&self.task)
+            .join(self.method.to_string())
+            .join(format!("s{}", self.seed))
+    }
+
+    /// Copies a finished cell's record files into `record`.
+    pub fn save_record(&self, record: &Path) -> Result<(), LearnerError> {
+        if !self.finished() {
+            return Err(LearnerError::Config(format!(
+                "{}: not finished (no final-eval.json), nothing to record",
+                self.dir.display()
+            )));
+        }
+        copy_files(&self.dir, &self.record_dir(record))
+    }
+
+    /// Where this cell is not finished but `record` holds it finished,
+    /// copies the record in (the cell then counts as finished and is not
+    /// run again). Returns whether it did.
+    pub fn restore_record(&self, record: &Path) -> Result<bool, LearnerError> {
+        let from = self.record_dir(record);
+        if self.finished() || !from.join("final-eval.json").is_file() {
+            return Ok(false);
+        }
+        copy_files(&from, &self.dir)?;
+        Ok(true)
+    }
+}
+
+/// Copies [`RECORD_FILES`] from one cell directory to another, each through
+/// a temporary file and a rename, `final-eval.json` last (its presence
+/// marks the cell finished, so a copy cut short is never taken for one).
+fn copy_files(from: &Path, to: &Path) -> Result<(), LearnerError> {
+    let mut names: Vec<&str> = RECORD_FILES.to_vec();
+    names.sort_by_key(|n| *n == "final-eval.json");
+    for name in names {
+        let (src, dst) = (from.join(name), to.join(name));
+        if !src.is_file() {
+            return Err(LearnerError::Config(format!(
+                "{}: missing (a cell's record needs {})",
+                src.display(),
+                RECORD_FILES.join(", ")
+            )));
+        }
+        if let Some(parent) = dst.parent() {
+            std::fs::create_dir_all(parent).map_err(io(format!("create {}", parent.display())))?;
+        }
+        let tmp = dst.with_extension("tmp");
+        std::fs::copy(&src, &tmp).map_err(io(format!(
+            "copy {} to {}",
+            src.display(),
+            tmp.display()
+        )))?;
+        std::fs::rename(&tmp, &dst).map_err(io(format!("rename {}", dst.display())))?;
+    }
+    Ok(())
+}
+
 /// The matrix in run order: seed by seed, so a stopped suite has whole
 /// seeds of every cell rather than all seeds of the first cells.
 pub fn plan(out: &Path, tasks: &[String], methods: &[Method], seeds: u64) -> Vec<Cell> {
@@ -689,6 +761,56 @@ mod tests {
         assert_eq!(cells[1].dir, Path::new("out/a/sft/s0"));
         assert_eq!(cells[5].dir, Path::new("out/a/sft/s1"));
         assert_eq!(cells[5].run_dir(), Path::new("out/a/sft/s1/run"));
+    }
+
+    #[test]
+    fn a_finished_cells_record_restores_it_finished_elsewhere_and_an_unfinished_one_has_none() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (out, record, fresh) = (
+            tmp.path().join("out"),
+            tmp.path().join("record"),
+            tmp.path().join("fresh"),
+        );
+        let methods = [Method::Sft];
+        let here = plan(&out, &["insert".into()], &methods, 1).remove(0);
+        std::fs::create_dir_all(here.run_dir()).unwrap();
+        for name in RECORD_FILES {
+            std::fs::write(here.dir.join(name), format!("{name}\n")).unwrap();
+        }
+        std::fs::remove_file(here.final_path()).unwrap();
+        let err = here.save_record(&record).unwrap_err().to_string();
+        assert!(err.contains("not finished"), "{err}");
+        std::fs::write(here.final_path(), "final\n").unwrap();
+        here.save_record(&record).unwrap();
+        assert_eq!(
+            here.record_dir(&record),
+            record.join("insert").join("sft").join("s0")
+        );
+        let there = plan(&fresh, &["insert".into()], &methods, 1).remove(0);
+        assert!(!there.finished());
+        assert!(there.restore_record(&record).unwrap());
+        assert!(there.finished());
+        for name in RECORD_FILES {
+            assert_eq!(
+                std::fs::read(there.dir.join(name)).unwrap(),
+                std::fs::read(here.dir.join(name)).unwrap(),
+                "{name}"
+            );
+        }
+        // Finished already: nothing copied over it.
+        std::fs::write(there.final_path(), "mine\n").unwrap();
+        assert!(!there.restore_record(&record).unwrap());
+        assert_eq!(
+            std::fs::read_to_string(there.final_path()).unwrap(),
+            "mine\n"
+        );
+        // A record missing a log is refused by name, and leaves no final
+        // evaluation behind (the cell stays unfinished).
+        std::fs::remove_file(here.record_dir(&record).join("run/metrics.jsonl")).unwrap();
+        let other = plan(&tmp.path().join("other"), &["insert".into()], &methods, 1).remove(0);
+        let err = other.restore_record(&record).unwrap_err().to_string();
+        assert!(err.contains("metrics.jsonl"), "{err}");
+        assert!(!other.finished());
     }
 
     fn result(method: Method, seed: u64, evals: Vec<(u64, usize, usize)>) -> CellResult {

@@ -165,7 +165,7 @@ impl Mean {
         let loss = (target - action.unsqueeze(0)).square().mean(None);
         self.opt.zero_grad();
         loss.backward();
-        self.opt.step();
+        self.opt.step()?;
         Ok(loss.double_value(&[]))
     }
 }

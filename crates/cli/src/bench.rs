@@ -70,6 +70,11 @@ pub struct BenchArgs {
     /// sharing the frozen ones saves) and stop.
     #[arg(long)]
     pub sizes_only: bool,
+    /// `bench learner`: both image encoders' convolutions in bfloat16
+    /// (`conv_bf16` of `[agent.critic_encoder.image]` and
+    /// `[agent.base.encoder.image]`).
+    #[arg(long)]
+    pub conv_bf16: bool,
 }
 
 fn bench_gym(args: &BenchArgs) -> Result<()> {
@@ -191,10 +196,12 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     // C = 8, the paper's Cube Pick value and the shapes of the JAX reference
     // round the figures were compared with (the default is 4 now; the round's
     // FLOPs differ by under 1%).
-    let agent_cfg = ExpoFtConfig {
+    let mut agent_cfg = ExpoFtConfig {
         replan: 8,
         ..ExpoFtConfig::default()
     };
+    agent_cfg.critic_encoder.image.conv_bf16 = args.conv_bf16;
+    agent_cfg.base.encoder.image.conv_bf16 = args.conv_bf16;
     let spec = agent_cfg.chunk_spec();
     let cameras = layout.cameras.clone();
     let mut agent = ExpoFt::new(agent_cfg.clone(), layout, 0, tch::Device::Cpu)?;
@@ -259,11 +266,17 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     let p = parts[parts.len() / 2].clone();
     println!(
         "learner, default nets (critic 10x3x256 + encoder {:?}x{}, flow 3x256, edit 3x256), \
-         batch {n}, two {size}x{size} cameras, {threads} libtorch threads, median of {reps}",
+         batch {n}, two {size}x{size} cameras, {threads} libtorch threads, convolutions in {conv}, \
+         median of {reps}",
         agent_cfg.critic_encoder.image.stage_depths,
         agent_cfg.critic_encoder.image.filters,
         size = args.image_size,
         threads = tch::get_num_threads(),
+        conv = if args.conv_bf16 {
+            "bfloat16"
+        } else {
+            "float32"
+        },
     );
     if let Some(r) = &rendezvous {
         println!(

@@ -34,7 +34,7 @@ use std::borrow::Borrow;
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 use crate::check;
 use crate::error::{NetsError, Result};
@@ -62,6 +62,12 @@ pub struct EncoderConfig {
     pub out_dim: i64,
     /// How the last feature map becomes a vector before the head.
     pub pooling: Pooling,
+    /// Run the convolutions in bfloat16 (inputs and weights cast, outputs
+    /// back to float32; the weights, GroupNorm and everything after stay
+    /// float32). 2-4x faster per convolution on CPUs with AVX-512 BF16 or
+    /// AMX, at bfloat16's 8-bit mantissa: off by default.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub conv_bf16: bool,
 }
 
 /// Reduction of the final `[B, C, h, w]` feature map.
@@ -91,6 +97,7 @@ impl Default for EncoderConfig {
             max_groups: 8,
             out_dim: 64,
             pooling: Pooling::SpatialSoftmax,
+            conv_bf16: false,
         }
     }
 }
@@ -110,6 +117,7 @@ impl EncoderConfig {
             max_groups: 8,
             out_dim: 512,
             pooling: Pooling::Average,
+            conv_bf16: false,
         }
     }
 
@@ -192,8 +200,41 @@ pub fn group_count(channels: i64, max_groups: i64) -> i64 {
         .unwrap_or(1)
 }
 
-fn conv(path: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64) -> nn::Conv2D {
-    nn::conv2d(
+/// A bias-free `k x k` convolution (padding `k / 2`), in float32 or, where
+/// `bf16`, in bfloat16.
+#[derive(Debug)]
+struct Conv {
+    inner: nn::Conv2D,
+    stride: i64,
+    padding: i64,
+    bf16: bool,
+}
+
+impl Conv {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        if !self.bf16 {
+            return self.inner.forward(x);
+        }
+        let bf = Kind::BFloat16;
+        x.to_kind(bf)
+            .conv2d(
+                &self.inner.ws.to_kind(bf),
+                None::<Tensor>,
+                [self.stride; 2],
+                [self.padding; 2],
+                [1, 1],
+                1,
+            )
+            .to_kind(Kind::Float)
+    }
+
+    fn ws(&self) -> &Tensor {
+        &self.inner.ws
+    }
+}
+
+fn conv(path: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, bf16: bool) -> Conv {
+    let inner = nn::conv2d(
         path,
         c_in,
         c_out,
@@ -204,7 +245,13 @@ fn conv(path: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64) -> nn::Conv2
             bias: false,
             ..Default::default()
         },
-    )
+    );
+    Conv {
+        inner,
+        stride,
+        padding: k / 2,
+        bf16,
+    }
 }
 
 fn group_norm(path: nn::Path, channels: i64, max_groups: i64) -> nn::GroupNorm {
@@ -229,29 +276,35 @@ fn subsample(x: &Tensor, stride: i64) -> Tensor {
 #[derive(Debug)]
 struct BasicBlock {
     stride: i64,
-    conv1: nn::Conv2D,
+    conv1: Conv,
     norm1: nn::GroupNorm,
-    conv2: nn::Conv2D,
+    conv2: Conv,
     norm2: nn::GroupNorm,
-    proj: Option<(nn::Conv2D, nn::GroupNorm)>,
+    proj: Option<(Conv, nn::GroupNorm)>,
 }
 
 impl BasicBlock {
-    fn new(path: &nn::Path, c_in: i64, c_out: i64, stride: i64, max_groups: i64) -> Self {
+    fn new(
+        path: &nn::Path,
+        (c_in, c_out): (i64, i64),
+        stride: i64,
+        max_groups: i64,
+        bf16: bool,
+    ) -> Self {
         // The 1x1 projection runs at stride 1 on the input subsampled by
         // `stride` (the same numbers as a strided 1x1 convolution, whose
         // backward is ~2x slower in oneDNN at these sizes).
         let proj = (stride != 1 || c_in != c_out).then(|| {
             (
-                conv(path / "proj", c_in, c_out, 1, 1),
+                conv(path / "proj", c_in, c_out, 1, 1, bf16),
                 group_norm(path / "proj_norm", c_out, max_groups),
             )
         });
         Self {
             stride,
-            conv1: conv(path / "conv1", c_in, c_out, 3, stride),
+            conv1: conv(path / "conv1", c_in, c_out, 3, stride, bf16),
             norm1: group_norm(path / "norm1", c_out, max_groups),
-            conv2: conv(path / "conv2", c_out, c_out, 3, 1),
+            conv2: conv(path / "conv2", c_out, c_out, 3, 1, bf16),
             norm2: group_norm(path / "norm2", c_out, max_groups),
             proj,
         }
@@ -272,7 +325,7 @@ impl BasicBlock {
 /// `[B, out_dim]` features in `(-1, 1)`. See the module docs.
 #[derive(Debug)]
 pub struct ResNetEncoder {
-    stem: nn::Conv2D,
+    stem: Conv,
     stem_norm: nn::GroupNorm,
     stem_pool: bool,
     blocks: Vec<BasicBlock>,
@@ -312,6 +365,7 @@ impl ResNetEncoder {
             config.filters,
             config.stem_kernel,
             config.stem_stride,
+            config.conv_bf16,
         );
         let stem_norm = group_norm(&stem_path / "norm", config.filters, g);
         let mut blocks = Vec::new();
@@ -321,7 +375,13 @@ impl ResNetEncoder {
             for j in 0..depth {
                 let stride = if i > 0 && j == 0 { 2 } else { 1 };
                 let block_path = path / format!("stage{i}") / format!("block{j}");
-                blocks.push(BasicBlock::new(&block_path, c_in, c_out, stride, g));
+                blocks.push(BasicBlock::new(
+                    &block_path,
+                    (c_in, c_out),
+                    stride,
+                    g,
+                    config.conv_bf16,
+                ));
                 c_in = c_out;
             }
         }
@@ -362,7 +422,7 @@ impl ResNetEncoder {
                 got: size,
             });
         }
-        check::kind_device("ResNetEncoder images", images, &self.stem.ws)?;
+        check::kind_device("ResNetEncoder images", images, self.stem.ws())?;
         let mut h = self
             .stem_norm
             .forward(&self.stem.forward(&(images - 0.5)))

@@ -240,3 +240,44 @@ fn conv_flops_count_each_convolution_once_at_its_output_size() {
         resnet34
     );
 }
+
+#[test]
+fn bf16_convolutions_keep_float32_weights_and_features_close_to_float32_ones() {
+    let _rng = common::seed(3);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let config = EncoderConfig::default();
+    let f32_enc = ResNetEncoder::new(vs.root() / "enc", &config).unwrap();
+    let bf_vs = nn::VarStore::new(Device::Cpu);
+    let bf_config = EncoderConfig {
+        conv_bf16: true,
+        ..EncoderConfig::default()
+    };
+    let bf_enc = ResNetEncoder::new(bf_vs.root() / "enc", &bf_config).unwrap();
+    let mut bf_vs = bf_vs;
+    bf_vs.copy(&vs).unwrap();
+    let x = images(4, 64, 64);
+    let (a, b) = (f32_enc.forward(&x).unwrap(), bf_enc.forward(&x).unwrap());
+    assert_eq!(b.kind(), Kind::Float, "features come back in float32");
+    let diff = (&a - &b).abs().max().double_value(&[]);
+    // bfloat16 keeps 8 bits of mantissa: close, but not float32's numbers.
+    assert!(diff < 0.05, "largest feature difference {diff}");
+    assert!(diff > 0.0, "the bf16 path ran in float32");
+    // Gradients reach the float32 weights.
+    b.sum(Kind::Float).backward();
+    for (name, t) in bf_vs.variables() {
+        assert_eq!(t.kind(), Kind::Float, "{name}");
+        if name.ends_with("conv1.weight") || name == "enc.stem.conv.weight" {
+            let g = t.grad();
+            assert!(
+                g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                "{name}"
+            );
+        }
+    }
+    // Serialised only where on (configs written before it read the same).
+    let text = toml::to_string(&config).unwrap();
+    assert!(!text.contains("conv_bf16"), "{text}");
+    assert!(toml::to_string(&bf_config)
+        .unwrap()
+        .contains("conv_bf16 = true"));
+}

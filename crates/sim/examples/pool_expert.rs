@@ -1,5 +1,6 @@
 //! How the pool-shot expert fares under action noise, and how its
-//! failures end: `cargo run -p expo-sim --example pool_expert -- 0.05 0.1`.
+//! failures end: `cargo run -p expo-sim --example pool_expert -- 0.05 0.1`
+//! (`POOL_CONFIG=file.toml` changes the task's fields).
 
 use expo_core::{EpisodeKind, EpisodeMeta};
 use expo_sim::{expert_episode, PoolShot, PoolShotConfig, ScriptedExpert};
@@ -9,11 +10,16 @@ fn main() {
         .skip(1)
         .filter_map(|a| a.parse().ok())
         .collect();
+    // POOL_CONFIG=file.toml: fields of PoolShotConfig to change.
+    let cfg = match std::env::var("POOL_CONFIG") {
+        Ok(path) => PoolShotConfig::from_file(std::path::Path::new(&path)).expect("a valid config"),
+        Err(_) => PoolShotConfig::default(),
+    };
     let mut env = PoolShot::new(PoolShotConfig {
         render: false,
-        ..PoolShotConfig::default()
+        ..cfg
     })
-    .expect("the default config is valid");
+    .expect("the config is valid");
     if std::env::var("TRACE").is_ok() {
         trace(&mut env, 0, noises[0]);
         return;

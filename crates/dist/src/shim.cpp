@@ -35,6 +35,23 @@ int guarded(char** err, F&& f) {
   return -1;
 }
 
+// Runs `collective` on one buffer holding the n tensors end to end (one
+// message instead of n), then copies the buffer back into them.
+template <typename F>
+void on_flat(at::Tensor** tensors, size_t n, F&& collective) {
+  std::vector<at::Tensor> flat;
+  flat.reserve(n);
+  for (size_t i = 0; i < n; ++i) flat.push_back(tensors[i]->detach().reshape({-1}));
+  std::vector<at::Tensor> buf = {at::cat(flat)};
+  collective(buf);
+  int64_t off = 0;
+  for (size_t i = 0; i < n; ++i) {
+    auto numel = tensors[i]->numel();
+    tensors[i]->detach().copy_(buf[0].narrow(0, off, numel).view(tensors[i]->sizes()));
+    off += numel;
+  }
+}
+
 }  // namespace
 
 struct ExpoPg {
@@ -92,23 +109,15 @@ ExpoPg* expo_pg_new(const char* addr, uint16_t port, int rank, int world,
 
 void expo_pg_free(ExpoPg* pg) { delete pg; }
 
-// Each of the n tensors becomes its mean over the ranks, in place: one
-// all-reduce of their concatenation, then copied back.
+
+// Each of the n tensors becomes its mean over the ranks, in place.
 int expo_pg_all_reduce_mean(ExpoPg* pg, at::Tensor** tensors, size_t n, char** err) {
   return guarded(err, [&] {
 #ifdef USE_C10D_GLOO
-    std::vector<at::Tensor> flat;
-    flat.reserve(n);
-    for (size_t i = 0; i < n; ++i) flat.push_back(tensors[i]->detach().reshape({-1}));
-    std::vector<at::Tensor> buf = {at::cat(flat)};
-    pg->pg->allreduce(buf)->wait(pg->timeout);
-    buf[0].div_(pg->world);
-    int64_t off = 0;
-    for (size_t i = 0; i < n; ++i) {
-      auto numel = tensors[i]->numel();
-      tensors[i]->detach().copy_(buf[0].narrow(0, off, numel).view(tensors[i]->sizes()));
-      off += numel;
-    }
+    on_flat(tensors, n, [&](std::vector<at::Tensor>& buf) {
+      pg->pg->allreduce(buf)->wait(pg->timeout);
+      buf[0].div_(pg->world);
+    });
 #else
     (void)pg; (void)tensors; (void)n;
     throw std::runtime_error("expo-dist was built without Gloo");
@@ -120,19 +129,11 @@ int expo_pg_all_reduce_mean(ExpoPg* pg, at::Tensor** tensors, size_t n, char** e
 int expo_pg_broadcast(ExpoPg* pg, at::Tensor** tensors, size_t n, int root, char** err) {
   return guarded(err, [&] {
 #ifdef USE_C10D_GLOO
-    std::vector<at::Tensor> flat;
-    flat.reserve(n);
-    for (size_t i = 0; i < n; ++i) flat.push_back(tensors[i]->detach().reshape({-1}));
-    std::vector<at::Tensor> buf = {at::cat(flat)};
-    c10d::BroadcastOptions opts;
-    opts.rootRank = root;
-    pg->pg->broadcast(buf, opts)->wait(pg->timeout);
-    int64_t off = 0;
-    for (size_t i = 0; i < n; ++i) {
-      auto numel = tensors[i]->numel();
-      tensors[i]->detach().copy_(buf[0].narrow(0, off, numel).view(tensors[i]->sizes()));
-      off += numel;
-    }
+    on_flat(tensors, n, [&](std::vector<at::Tensor>& buf) {
+      c10d::BroadcastOptions opts;
+      opts.rootRank = root;
+      pg->pg->broadcast(buf, opts)->wait(pg->timeout);
+    });
 #else
     (void)pg; (void)tensors; (void)n; (void)root;
     throw std::runtime_error("expo-dist was built without Gloo");

@@ -19,6 +19,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let (mut policy, _) = load_policy(&dir, &cfg, layout)?;
     let c = policy.replan();
+    // TRACE=i: every tick of trial i (grip, yaw, the policy's action and
+    // what the expert would do there).
+    let trace: Option<u64> = std::env::var("TRACE").ok().and_then(|t| t.parse().ok());
     let (mut ang, mut spd) = (Vec::new(), Vec::new());
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i)?;
@@ -31,7 +34,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let outcome = 'ep: loop {
             let chunk = policy.act_eval(&obs)?.chunk;
             for k in 0..c {
-                let t = env.step(&Action::new(chunk[k * 3..(k + 1) * 3].to_vec()))?;
+                let act = &chunk[k * 3..(k + 1) * 3];
+                if trace == Some(i) {
+                    use expo_sim::ScriptedTask;
+                    let s = env.state();
+                    let e = env.expert_plan().action;
+                    println!(
+                        "  grip ({:.3}, {:.3}) yaw {:.3} white ({:.3}, {:.3}) | policy \
+                         [{:.2} {:.2} {:.2}] expert [{:.2} {:.2} {:.2}]",
+                        s.grip.x, s.grip.y, s.yaw, s.white.x, s.white.y,
+                        act[0], act[1], act[2], e[0], e[1], e[2]
+                    );
+                }
+                let t = env.step(&Action::new(act.to_vec()))?;
                 obs = t.observation;
                 let s = *env.state();
                 min_black = min_black.min((s.black.x - pocket[0]).hypot(s.black.y - pocket[1]));

@@ -42,8 +42,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     println!(
                         "  grip ({:.3}, {:.3}) yaw {:.3} white ({:.3}, {:.3}) | policy \
                          [{:.2} {:.2} {:.2}] expert [{:.2} {:.2} {:.2}]",
-                        s.grip.x, s.grip.y, s.yaw, s.white.x, s.white.y,
-                        act[0], act[1], act[2], e[0], e[1], e[2]
+                        s.grip.x,
+                        s.grip.y,
+                        s.yaw,
+                        s.white.x,
+                        s.white.y,
+                        act[0],
+                        act[1],
+                        act[2],
+                        e[0],
+                        e[1],
+                        e[2]
                     );
                 }
                 let t = env.step(&Action::new(act.to_vec()))?;

@@ -111,16 +111,17 @@ fn the_success_rule_fails_a_foul_a_pocketed_white_and_a_short_shot() {
         black_pocketed: false,
         ..base
     }));
-    // In the physics: a stroke far too soft leaves the black ball short.
+    // In the physics: a stroke far too soft (a fifth of the expert's speed)
+    // leaves the black ball short.
     let mut env = env();
     set_up(&mut env, 5);
-    let t = stroke(&mut env, 0.25, 3);
+    let v = env.stroke_speed() / env.config().max_speed;
+    let t = stroke(&mut env, 0.2 * v, 12);
     let s = *env.state();
     assert!(t.terminated && !t.success, "{s:?}");
     assert!(s.shot && !s.black_pocketed, "{s:?}");
     // The expert's speed from the same set-up pockets it.
     set_up(&mut env, 5);
-    let v = env.stroke_speed() / env.config().max_speed;
     let t = stroke(&mut env, v, 3);
     assert!(t.success, "{:?}", env.state());
 }

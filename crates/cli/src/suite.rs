@@ -11,7 +11,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use expo_learner::suite::{plan, read_cell, write_report, Cell, Method};
+use expo_learner::suite::{
+    plan, read_cell, recorded_cells, write_report, Cell, CellResult, Method,
+};
 
 #[derive(Args)]
 pub struct SuiteArgs {
@@ -123,16 +125,32 @@ pub fn suite(args: &SuiteArgs) -> Result<()> {
             .as_ref()
             .map(|r| format!(" --record {}", r.display()))
             .unwrap_or_default();
-    let mut reports = vec![&args.out];
-    reports.extend(&args.record);
-    for dir in reports {
+    let report = |dir: &std::path::Path, results: &[CellResult], command: &str| -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-        write_report(dir, &results, &command)?;
+        write_report(dir, results, command)?;
         println!(
             "report of {} finished cells: {}/results.md, results.csv, <task>.png",
             results.len(),
             dir.display()
         );
+        Ok(())
+    };
+    report(&args.out, &results, &command)?;
+    // The record's report covers every cell it holds, this suite's and
+    // those recorded by earlier ones.
+    if let Some(record) = &args.record {
+        let all = recorded_cells(record)?
+            .iter()
+            .map(read_cell)
+            .collect::<Result<Vec<_>, _>>()?;
+        report(
+            record,
+            &all,
+            &format!(
+                "{command} (with the cells recorded in {} before it)",
+                record.display()
+            ),
+        )?;
     }
     if results.len() < cells.len() {
         bail!(

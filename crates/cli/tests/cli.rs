@@ -385,6 +385,35 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         std::fs::read_to_string(record.join("results.csv")).unwrap(),
         csv
     );
+    // A later suite of other cells into the same record: its own report has
+    // its cells, the record's has all four.
+    let (ok, text) = expo_ft(&[
+        "suite",
+        "--tasks",
+        "insert",
+        "--methods",
+        "no-interventions",
+        "--seeds",
+        "1",
+        "--budget",
+        "30",
+        "--trials",
+        "2",
+        "--smoke",
+        "--out",
+        tmp.path().join("later").to_str().unwrap(),
+        "--record",
+        record.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let later = std::fs::read_to_string(tmp.path().join("later/results.csv")).unwrap();
+    assert_eq!(later.lines().count(), 2, "{later}");
+    let all = std::fs::read_to_string(record.join("results.csv")).unwrap();
+    assert_eq!(all.lines().count(), 5, "{all}");
+    assert!(
+        all.contains("insert,no-interventions,0,") && all.contains("insert,sft,0,"),
+        "{all}"
+    );
     let (ok, text) = expo_ft(&[
         "suite",
         "--methods",

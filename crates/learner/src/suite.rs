@@ -278,6 +278,67 @@ impl Cell {
     }
 }
 
+/// Every finished cell a record holds (`<record>/<task>/<method>/s<seed>`
+/// with its `final-eval.json`), in the plan's order: seed, task, method.
+/// Directories that are not cells (a report's files, an unknown method)
+/// are skipped.
+pub fn recorded_cells(record: &Path) -> Result<Vec<Cell>, LearnerError> {
+    let dirs = |p: &Path| -> Result<Vec<(String, PathBuf)>, LearnerError> {
+        let mut out = Vec::new();
+        let entries = match std::fs::read_dir(p) {
+            Ok(e) => e,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(io(format!("read {}", p.display()))(e)),
+        };
+        for entry in entries {
+            let entry = entry.map_err(io(format!("read {}", p.display())))?;
+            if entry.path().is_dir() {
+                out.push((
+                    entry.file_name().to_string_lossy().into_owned(),
+                    entry.path(),
+                ));
+            }
+        }
+        out.sort();
+        Ok(out)
+    };
+    let mut cells = Vec::new();
+    for (task, task_dir) in dirs(record)? {
+        if task_preset(&task).is_err() {
+            continue;
+        }
+        for (method, method_dir) in dirs(&task_dir)? {
+            let Ok(method) = method.parse::<Method>() else {
+                continue;
+            };
+            for (seed, dir) in dirs(&method_dir)? {
+                let Some(seed) = seed.strip_prefix('s').and_then(|n| n.parse().ok()) else {
+                    continue;
+                };
+                let cell = Cell {
+                    task: task.clone(),
+                    method,
+                    seed,
+                    dir,
+                };
+                if cell.finished() {
+                    cells.push(cell);
+                }
+            }
+        }
+    }
+    let order = |m: Method| METHOD_NAMES.iter().position(|n| *n == m.to_string());
+    cells.sort_by_key(|c| {
+        (
+            c.seed,
+            c.task.clone(),
+            order(c.method),
+            c.method.to_string(),
+        )
+    });
+    Ok(cells)
+}
+
 /// Copies [`RECORD_FILES`] from one cell directory to another, each through
 /// a temporary file and a rename, `final-eval.json` last (its presence
 /// marks the cell finished, so a copy cut short is never taken for one).

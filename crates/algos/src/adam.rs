@@ -57,11 +57,6 @@ impl Adam {
         self.sync = group;
     }
 
-    /// The variables this optimiser updates, by name.
-    pub fn params(&self) -> &[(String, Tensor)] {
-        &self.params
-    }
-
     pub fn steps(&self) -> u64 {
         self.step
     }

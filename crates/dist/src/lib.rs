@@ -6,9 +6,8 @@
 //! gives up after the group's timeout with the error libtorch raised, so a
 //! rank that dies makes the others fail rather than hang.
 //!
-//! NCCL (CUDA) groups are not built: on CUDA tensors the Gloo group stages
-//! through host memory where libtorch supports it, and [`ProcessGroup::new`]
-//! refuses nothing else.
+//! NCCL (CUDA) groups are not built, and the Gloo group has not been tried
+//! on CUDA tensors (no GPU has been at hand).
 
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::time::Duration;
@@ -159,9 +158,11 @@ pub struct ProcessGroup {
     world: usize,
 }
 
-// SAFETY: the c10d group is used from one thread at a time (`&mut` is not
-// needed: libtorch's process groups are thread-safe for sequential calls,
-// and every method here blocks until its collective is done).
+// SAFETY: the handle owns its c10d store and group, which nothing else
+// points at; libtorch's process groups may be called from any thread, and
+// every method here waits for its own collective. (Collectives issued from
+// several threads at once would have to be issued in the same order on
+// every rank; the learner issues them from one thread.)
 unsafe impl Send for ProcessGroup {}
 unsafe impl Sync for ProcessGroup {}
 

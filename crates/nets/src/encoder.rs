@@ -64,8 +64,9 @@ pub struct EncoderConfig {
     pub pooling: Pooling,
     /// Run the convolutions in bfloat16 (inputs and weights cast, outputs
     /// back to float32; the weights, GroupNorm and everything after stay
-    /// float32). 2-4x faster per convolution on CPUs with AVX-512 BF16 or
-    /// AMX, at bfloat16's 8-bit mantissa: off by default.
+    /// float32). Measured on an AVX-512 BF16 CPU: 2-4x faster per
+    /// convolution but only ~10% off an update round, at bfloat16's 8-bit
+    /// mantissa and with learning not yet compared: off by default.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub conv_bf16: bool,
 }

@@ -1256,6 +1256,19 @@ pub struct AgentCounters {
     pub rng: ChaCha8Rng,
 }
 
+impl AgentCounters {
+    /// As a checkpoint's `Agent::counters` holds it.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).unwrap_or_default()
+    }
+
+    /// From a checkpoint's counters, refused by name where malformed.
+    pub fn from_json(value: serde_json::Value) -> Result<Self, AgentError> {
+        serde_json::from_value(value)
+            .map_err(|e| AgentError::Checkpoint(format!("agent counters: {e}")))
+    }
+}
+
 /// Reseeds libtorch's generator from `rng`, so every random tensor is a
 /// function of state the checkpoint holds.
 pub(crate) fn reseed_torch(rng: &mut ChaCha8Rng) {
@@ -1612,12 +1625,10 @@ impl Agent for ExpoFt {
         ExpoFt::optimizers_mut(self).into()
     }
     fn counters(&self) -> serde_json::Value {
-        serde_json::to_value(ExpoFt::counters(self)).unwrap_or_default()
+        ExpoFt::counters(self).to_json()
     }
     fn restore_counters(&mut self, counters: serde_json::Value) -> Result<(), AgentError> {
-        let c: AgentCounters = serde_json::from_value(counters)
-            .map_err(|e| AgentError::Checkpoint(format!("agent counters: {e}")))?;
-        ExpoFt::restore_counters(self, c);
+        ExpoFt::restore_counters(self, AgentCounters::from_json(counters)?);
         Ok(())
     }
     fn frozen_base(&self) -> Option<FrozenBase> {

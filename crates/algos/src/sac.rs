@@ -643,25 +643,34 @@ impl SacAgent {
     }
 }
 
-impl Policy for SacAgent {
-    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
-        reseed_torch(&mut self.rng);
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act(cfg, sac, layout, self.device, obs, false)
-    }
-    fn act_eval(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act(cfg, sac, layout, self.device, obs, true)
-    }
-    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
-        reseed_torch(&mut self.rng);
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act_base(cfg, sac, layout, self.device, obs)
-    }
-    fn replan(&self) -> usize {
-        self.cfg.replan
-    }
+/// Acting is the same for the agent and its published copies: both hold
+/// `cfg`, `sac`, `layout`, `device`, `nets` and an `rng` of their own.
+macro_rules! sac_policy {
+    ($t:ty) => {
+        impl Policy for $t {
+            fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+                reseed_torch(&mut self.rng);
+                let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
+                self.nets.act(cfg, sac, layout, self.device, obs, false)
+            }
+            fn act_eval(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
+                let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
+                self.nets.act(cfg, sac, layout, self.device, obs, true)
+            }
+            fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
+                reseed_torch(&mut self.rng);
+                let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
+                self.nets.act_base(cfg, sac, layout, self.device, obs)
+            }
+            fn replan(&self) -> usize {
+                self.cfg.replan
+            }
+        }
+    };
 }
+
+sac_policy!(SacAgent);
+sac_policy!(SacPolicy);
 
 /// A published copy of a SAC baseline's acting networks, with its own RNG.
 pub struct SacPolicy {
@@ -681,26 +690,6 @@ impl SacPolicy {
         }
         self.version = version;
         Ok(())
-    }
-}
-
-impl Policy for SacPolicy {
-    fn act(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
-        reseed_torch(&mut self.rng);
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act(cfg, sac, layout, self.device, obs, false)
-    }
-    fn act_eval(&mut self, obs: &Observation) -> Result<Decision, AgentError> {
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act(cfg, sac, layout, self.device, obs, true)
-    }
-    fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
-        reseed_torch(&mut self.rng);
-        let (cfg, sac, layout) = (&self.cfg, &self.sac, &self.layout);
-        self.nets.act_base(cfg, sac, layout, self.device, obs)
-    }
-    fn replan(&self) -> usize {
-        self.cfg.replan
     }
 }
 
@@ -793,15 +782,14 @@ impl Agent for SacAgent {
         v
     }
     fn counters(&self) -> serde_json::Value {
-        serde_json::to_value(AgentCounters {
+        AgentCounters {
             updates: self.updates,
             rng: self.rng.clone(),
-        })
-        .unwrap_or_default()
+        }
+        .to_json()
     }
     fn restore_counters(&mut self, counters: serde_json::Value) -> Result<(), AgentError> {
-        let c: AgentCounters = serde_json::from_value(counters)
-            .map_err(|e| AgentError::Checkpoint(format!("agent counters: {e}")))?;
+        let c = AgentCounters::from_json(counters)?;
         self.updates = c.updates;
         self.rng = c.rng;
         Ok(())

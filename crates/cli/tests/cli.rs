@@ -324,21 +324,25 @@ fn demos_go_out_to_lerobot_and_back_and_a_live_run_is_not_written() {
     assert!(!ok && text.contains("convert_dataset_v21_to_v30"), "{text}");
 }
 
-#[test]
-fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("suite");
-    let record = tmp.path().join("record");
-    let args = [
+/// `expo-ft suite --smoke` over one seed: 2 final trials, 2 cells at a
+/// time, into `out` (and `record` where given).
+fn smoke_suite(
+    task: &str,
+    methods: &str,
+    budget: &str,
+    out: &Path,
+    record: Option<&Path>,
+) -> (bool, String) {
+    let mut args = vec![
         "suite",
         "--tasks",
-        "insert",
+        task,
         "--methods",
-        "expo-ft,sft,hg-dagger",
+        methods,
         "--seeds",
         "1",
         "--budget",
-        "30",
+        budget,
         "--trials",
         "2",
         "--jobs",
@@ -346,10 +350,20 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         "--smoke",
         "--out",
         out.to_str().unwrap(),
-        "--record",
-        record.to_str().unwrap(),
     ];
-    let (ok, text) = expo_ft(&args);
+    if let Some(r) = record {
+        args.extend(["--record", r.to_str().unwrap()]);
+    }
+    expo_ft(&args)
+}
+
+#[test]
+fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("suite");
+    let record = tmp.path().join("record");
+    let run = |out: &Path| smoke_suite("insert", "expo-ft,sft,hg-dagger", "30", out, Some(&record));
+    let (ok, text) = run(&out);
     assert!(ok, "{text}");
     assert!(text.contains("3 to run"), "{text}");
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
@@ -364,16 +378,13 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     assert_eq!(fields(rows[1])[9], "2");
     assert!(out.join("insert.png").is_file() && out.join("results.md").is_file());
     // A second run finds every cell finished and runs nothing.
-    let (ok, text) = expo_ft(&args);
+    let (ok, text) = run(&out);
     assert!(ok, "{text}");
     assert!(text.contains("3 finished, 0 to run"), "{text}");
     // On another machine (a fresh --out) the record restores the finished
     // cells: nothing runs and the report is the same.
     let fresh = tmp.path().join("fresh");
-    let mut again = args.to_vec();
-    let at = again.iter().position(|a| *a == "--out").unwrap() + 1;
-    again[at] = fresh.to_str().unwrap();
-    let (ok, text) = expo_ft(&again);
+    let (ok, text) = run(&fresh);
     assert!(ok, "{text}");
     assert!(text.contains("3 finished cell(s) restored"), "{text}");
     assert!(text.contains("3 finished, 0 to run"), "{text}");
@@ -387,26 +398,16 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
     );
     // A later suite of other cells into the same record: its own report has
     // its cells, the record's has all four.
-    let (ok, text) = expo_ft(&[
-        "suite",
-        "--tasks",
+    let later_out = tmp.path().join("later");
+    let (ok, text) = smoke_suite(
         "insert",
-        "--methods",
         "no-interventions",
-        "--seeds",
-        "1",
-        "--budget",
         "30",
-        "--trials",
-        "2",
-        "--smoke",
-        "--out",
-        tmp.path().join("later").to_str().unwrap(),
-        "--record",
-        record.to_str().unwrap(),
-    ]);
+        &later_out,
+        Some(&record),
+    );
     assert!(ok, "{text}");
-    let later = std::fs::read_to_string(tmp.path().join("later/results.csv")).unwrap();
+    let later = std::fs::read_to_string(later_out.join("results.csv")).unwrap();
     assert_eq!(later.lines().count(), 2, "{later}");
     let all = std::fs::read_to_string(record.join("results.csv")).unwrap();
     assert_eq!(all.lines().count(), 5, "{all}");
@@ -428,24 +429,7 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
 fn a_smoke_suite_trains_and_evaluates_the_rl_baselines() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("suite");
-    let (ok, text) = expo_ft(&[
-        "suite",
-        "--tasks",
-        "cube-pick",
-        "--methods",
-        "hil-serl,dsrl",
-        "--seeds",
-        "1",
-        "--budget",
-        "40",
-        "--trials",
-        "2",
-        "--jobs",
-        "2",
-        "--smoke",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, text) = smoke_suite("cube-pick", "hil-serl,dsrl", "40", &out, None);
     assert!(ok, "{text}");
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();

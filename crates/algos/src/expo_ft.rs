@@ -18,7 +18,7 @@ use expo_nets::{
     Temperature, TemperatureConfig,
 };
 use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
-use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom};
+use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom, Timeout};
 use rand::seq::index::sample as sample_indices;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -79,6 +79,10 @@ pub struct ExpoFtConfig {
     pub gamma: f64,
     /// Chunks in the return (1 = one-step chunk TD).
     pub n_step: usize,
+    /// What an episode's time limit means to the TD target: `bootstrap`
+    /// (from the episode's final observation) or `terminal` (the authors'
+    /// masks: the return stops there). See [`Timeout`].
+    pub timeout: Timeout,
     /// Critic minibatches per update round.
     pub utd: usize,
     pub batch_size: usize,
@@ -145,6 +149,7 @@ impl Default for ExpoFtConfig {
             edit_scale: 0.2,
             gamma: 0.99,
             n_step: 1,
+            timeout: Timeout::Bootstrap,
             utd: 20,
             batch_size: 64,
             lr: 3e-4,
@@ -250,6 +255,7 @@ impl ExpoFtConfig {
             horizon: self.horizon,
             gamma: self.gamma as f32,
             n_step: self.n_step,
+            timeout: self.timeout,
         }
     }
 }

@@ -17,7 +17,9 @@
 //!   n_step, len - t)`, stopping at a terminated step.
 //! - `discount`: `gamma^k_real`; `done`: a terminated step was summed (then
 //!   the learner does not bootstrap). A truncated episode is not done: its
-//!   last chunk bootstraps from the episode's final observation.
+//!   last chunk bootstraps from the episode's final observation, unless the
+//!   spec's [`Timeout::Terminal`] makes a time-limit step end it like a
+//!   terminated one.
 //!
 //! With an [`EpisodeStore`] behind it, every inserted episode is written
 //! durably before the buffer holds it, and [`ReplayBuffer::open`] loads the
@@ -193,6 +195,36 @@ pub struct ChunkSpec {
     pub gamma: f32,
     /// Chunks summed into the return (`>= 1`); the return covers `C * n_step` steps.
     pub n_step: usize,
+    /// What an episode's time limit means to the return (see [`Timeout`]).
+    #[serde(default)]
+    pub timeout: Timeout,
+}
+
+/// What the last step of an episode that hit its time limit (`truncated`)
+/// means to a chunk transition that reaches it. An episode cut short for
+/// another reason (an actor that vanished) has no truncated step and always
+/// bootstraps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Timeout {
+    /// Not a terminal state: the last chunk bootstraps from the episode's
+    /// final observation (the observation carries no clock, so the state
+    /// after a time-out looks like any other).
+    #[default]
+    Bootstrap,
+    /// Terminal, as the EXPO-FT authors' `masks` treat every episode end:
+    /// the return stops there and nothing is bootstrapped, so running out of
+    /// time is worth what it earned, never what the critic hopes for later.
+    Terminal,
+}
+
+impl fmt::Display for Timeout {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Timeout::Bootstrap => "bootstrap",
+            Timeout::Terminal => "terminal",
+        })
+    }
 }
 
 impl ChunkSpec {
@@ -508,7 +540,7 @@ impl ReplayBuffer {
         let ahead = &episode.steps[start.t..];
         let actions = padded_actions(ahead, spec.chunk_len);
         let base = padded_actions(ahead, spec.horizon);
-        let ret = discounted_return(ahead, spec.return_steps(), spec.gamma);
+        let ret = discounted_return(ahead, spec);
         let next_observation = ahead
             .get(ret.steps)
             .map_or(&episode.final_observation, |step| &step.observation);
@@ -691,20 +723,23 @@ struct DiscountedReturn {
     done: bool,
 }
 
-/// Sums `gamma^k r_k` over the first `max_steps` of `steps`, stopping after a
-/// terminated step.
-fn discounted_return(steps: &[StepRecord], max_steps: usize, gamma: f32) -> DiscountedReturn {
+/// Sums `gamma^k r_k` over the first `spec.return_steps()` of `steps`,
+/// stopping after a terminated step (or a truncated one, with
+/// [`Timeout::Terminal`]).
+fn discounted_return(steps: &[StepRecord], spec: &ChunkSpec) -> DiscountedReturn {
+    let gamma = spec.gamma;
+    let timeout_ends = spec.timeout == Timeout::Terminal;
     let mut ret = DiscountedReturn {
         reward: 0.0,
         discount: 1.0,
         steps: 0,
         done: false,
     };
-    for step in steps.iter().take(max_steps) {
+    for step in steps.iter().take(spec.return_steps()) {
         ret.reward += ret.discount * step.reward;
         ret.discount *= gamma;
         ret.steps += 1;
-        if step.terminated {
+        if step.terminated || (timeout_ends && step.truncated) {
             ret.done = true;
             break;
         }

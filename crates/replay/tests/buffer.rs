@@ -15,7 +15,7 @@ use expo_core::{
 };
 use expo_replay::{
     BufferError, ChunkSpec, ChunkStart, EpisodeProblem, EpisodeStore, ReplayBuffer, SampleFrom,
-    StoreError, StoreHeader,
+    StoreError, StoreHeader, Timeout,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -102,6 +102,7 @@ fn spec(chunk_len: usize, horizon: usize, n_step: usize) -> ChunkSpec {
         horizon,
         gamma: 0.9,
         n_step,
+        timeout: Timeout::Bootstrap,
     }
 }
 
@@ -176,6 +177,37 @@ fn a_truncated_episode_is_not_done_and_bootstraps_from_its_final_observation() {
     assert_close(c.reward, 2.71, "1 + 0.9 + 0.81");
     assert_close(c.discount, 0.729, "discount 0.9^3");
     assert_eq!(c.next_observation, &obs(200));
+}
+
+#[test]
+fn with_terminal_timeouts_a_time_limit_ends_the_return_and_nothing_else_changes() {
+    let mut e = online(0, 10, Ending::TimeLimit);
+    for step in &mut e.steps {
+        step.reward = 1.0;
+    }
+    let buffer = buffer_of(vec![e]);
+    let terminal = ChunkSpec {
+        timeout: Timeout::Terminal,
+        ..spec(4, 4, 1)
+    };
+    let c = buffer.chunk(start(0, 7), &terminal).unwrap();
+    assert!(c.done, "the time-limit step is summed: no bootstrap");
+    assert_eq!(c.valid, 3);
+    assert_close(c.reward, 2.71, "1 + 0.9 + 0.81");
+    assert_eq!(c.next_observation, &obs(200));
+    // A chunk that does not reach the time limit still bootstraps, as does
+    // an episode that stopped without the flag (an actor that vanished).
+    let early = buffer.chunk(start(0, 2), &terminal).unwrap();
+    assert!(!early.done);
+    assert_eq!(early.next_observation, &obs(6));
+    let mut cut = online(1, 5, Ending::TimeLimit);
+    cut.steps[4].truncated = false;
+    let buffer = buffer_of(vec![cut]);
+    assert!(!buffer.chunk(start(0, 3), &terminal).unwrap().done);
+    // The spec's old serialised form (no `timeout`) reads as bootstrap.
+    let old: ChunkSpec =
+        serde_json::from_str(r#"{"chunk_len":4,"horizon":8,"gamma":0.99,"n_step":1}"#).unwrap();
+    assert_eq!(old.timeout, Timeout::Bootstrap);
 }
 
 #[test]

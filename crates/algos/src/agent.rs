@@ -49,6 +49,16 @@ pub trait Published: Policy + Send + 'static {
     fn version(&self) -> u64;
     /// Takes another copy's weights and version (no allocation).
     fn copy_from(&mut self, other: &Self) -> Result<(), AgentError>;
+    /// The weights that train, by `<store>/<variable>` (frozen base weights
+    /// left out): what an inference replica receives ([`crate::weights`]).
+    fn trainable_weights(&self) -> BTreeMap<String, tch::Tensor>;
+    /// Copies such weights in (all of them, shapes checked, nothing extra)
+    /// and takes `version`.
+    fn load_trainable_weights(
+        &mut self,
+        named: &BTreeMap<String, tch::Tensor>,
+        version: u64,
+    ) -> Result<(), AgentError>;
 }
 
 /// A learning method as the learner drives it.

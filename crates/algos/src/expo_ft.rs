@@ -7,7 +7,7 @@
 //! Chunks are flattened row-major: a chunk of `C` actions of dimension `A` is
 //! a `[C*A]` row whose first `A` values are the first action.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -1502,6 +1502,18 @@ impl OtfPolicy {
         ]
     }
 
+    /// The acting stores under their checkpoint file stems.
+    fn named_stores(&self) -> [(&'static str, &VarStore); 5] {
+        let [b, e, c, t, x] = self.stores();
+        [
+            ("base", b),
+            ("encoder", e),
+            ("critic", c),
+            ("critic_target", t),
+            ("edit", x),
+        ]
+    }
+
     /// Copies `[base, encoder, critic heads, target heads, edit]` weights in
     /// (of the base, only what trains: the frozen weights are shared).
     fn copy_nets(&mut self, from: [&VarStore; 5], version: u64) -> Result<(), AgentError> {
@@ -1587,6 +1599,18 @@ impl Published for OtfPolicy {
     }
     fn copy_from(&mut self, other: &Self) -> Result<(), AgentError> {
         OtfPolicy::copy_from(self, other)
+    }
+    fn trainable_weights(&self) -> BTreeMap<String, Tensor> {
+        crate::weights::named_trainable(&self.named_stores(), ("base", &self.frozen))
+    }
+    fn load_trainable_weights(
+        &mut self,
+        named: &BTreeMap<String, Tensor>,
+        version: u64,
+    ) -> Result<(), AgentError> {
+        crate::weights::load_trainable(&self.named_stores(), ("base", &self.frozen), named)?;
+        self.version = version;
+        Ok(())
     }
 }
 

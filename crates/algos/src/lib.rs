@@ -5,6 +5,7 @@ pub mod agent;
 pub mod augment;
 pub mod expo_ft;
 pub mod sac;
+pub mod weights;
 
 pub use agent::{optimizer_tensors, Agent, FrozenBase, Metrics, Policy, Published, Sampler};
 pub use sac::{Algorithm, SacAgent, SacConfig, SacPolicy};

@@ -27,6 +27,8 @@
 //! critic, encoder, augmentation, the base flow policy) come from the same
 //! [`ExpoFtConfig`]; what differs is in [`SacConfig`].
 
+use std::collections::{BTreeMap, BTreeSet};
+
 use expo_core::Observation;
 use expo_nets::{polyak_update, EnsembleMlp, FlowPolicy, TanhGaussian, Temperature};
 use expo_nets::{TanhGaussianConfig, TemperatureConfig};
@@ -232,6 +234,17 @@ impl SacNets {
     }
 
     /// Encoder, critic heads, actor, then the base (DSRL).
+    /// The acting stores under their checkpoint file stems.
+    fn named_stores(&self) -> Vec<(&'static str, &VarStore)> {
+        let mut v = vec![
+            ("encoder", &self.encoder_vs),
+            ("critic", &self.critic_vs),
+            ("actor", &self.actor_vs),
+        ];
+        v.extend(self.base.as_ref().map(|(vs, _)| ("base", vs)));
+        v
+    }
+
     fn stores(&self) -> Vec<&VarStore> {
         let mut v = vec![&self.encoder_vs, &self.critic_vs, &self.actor_vs];
         v.extend(self.base.as_ref().map(|(vs, _)| vs));
@@ -699,6 +712,19 @@ impl Published for SacPolicy {
     }
     fn copy_from(&mut self, other: &Self) -> Result<(), AgentError> {
         self.copy_nets(other.nets.stores(), other.version)
+    }
+    fn trainable_weights(&self) -> BTreeMap<String, Tensor> {
+        crate::weights::named_trainable(&self.nets.named_stores(), ("", &BTreeSet::new()))
+    }
+    fn load_trainable_weights(
+        &mut self,
+        named: &BTreeMap<String, Tensor>,
+        version: u64,
+    ) -> Result<(), AgentError> {
+        let none = BTreeSet::new();
+        crate::weights::load_trainable(&self.nets.named_stores(), ("", &none), named)?;
+        self.version = version;
+        Ok(())
     }
 }
 

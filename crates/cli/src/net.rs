@@ -7,7 +7,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use expo_learner::actor::{build_device, Actor, DeviceKind, EpisodeOutcome};
 use expo_learner::TrainConfig;
-use expo_serve::{fingerprint, ActorOptions, RemoteLink, ServeOptions, Server};
+use expo_serve::{
+    fingerprint, ActorOptions, RemoteLink, Replica, ReplicaOptions, ServeOptions, Server,
+};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -47,6 +49,34 @@ pub struct ServeArgs {
     pub quarantine_damaged: bool,
     #[arg(long)]
     pub quiet: bool,
+    /// `learner` (the default: the trainer itself) or `inference`: a
+    /// replica that holds an acting copy, takes the learner's weights after
+    /// each round, answers `/` and `/actor` itself and forwards the actors'
+    /// steps to the learner (`--learner`). It keeps no run directory.
+    #[arg(long, value_enum, default_value_t = Role::Learner)]
+    pub role: Role,
+    /// With `--role inference`: the learner, `ws://host:port` (the API key,
+    /// when set, is sent to it as well).
+    #[arg(long, required_if_eq("role", "inference"))]
+    pub learner: Option<String>,
+    /// With `--role inference`: the replica's name in the learner's log.
+    #[arg(long, default_value = "replica-0")]
+    pub name: String,
+    /// With `--role inference`: seconds between asking the learner for
+    /// newer weights.
+    #[arg(long, default_value_t = 0.5)]
+    pub poll_every: f64,
+    /// With `--role inference`: seeds the replica's acting RNG (replicas
+    /// beside each other should differ).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Which part of a deployment `expo-ft serve` is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Role {
+    Learner,
+    Inference,
 }
 
 fn load_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
@@ -63,7 +93,59 @@ fn seconds(s: f64, what: &str) -> Result<std::time::Duration> {
     Ok(std::time::Duration::from_secs_f64(s))
 }
 
+/// The listening side both roles share.
+fn serve_options(args: &ServeArgs) -> Result<ServeOptions> {
+    let mut opts = ServeOptions::loopback(args.port);
+    opts.bind = SocketAddr::new(args.host, args.port);
+    opts.api_key = args.api_key.clone();
+    opts.dead_after = seconds(args.dead_after, "--dead-after")?;
+    opts.actor_grace = seconds(args.actor_grace, "--actor-grace")?;
+    opts.exit_when_done = !args.keep_serving;
+    if args.max_connections == 0 {
+        bail!("--max-connections must be at least 1");
+    }
+    opts.max_connections = args.max_connections;
+    Ok(opts)
+}
+
+/// `serve --role inference`: the replica, its policy built from the
+/// learner's config (weights from the learner before the first decision).
+fn serve_replica(args: &ServeArgs, learner: &str) -> Result<()> {
+    if args.resume || args.quarantine_damaged {
+        bail!("--resume and --quarantine-damaged are the learner's: a replica keeps no run");
+    }
+    let cfg = load_config(&args.config)?;
+    cfg.validate()?;
+    let env = expo_learner::task::make_env(&cfg)?;
+    use expo_core::Env as _;
+    let (spec, act) = (env.observation_spec().clone(), env.action_spec().clone());
+    let layout = expo_algos::expo_ft::Layout::new(&spec, &act);
+    let agent = expo_learner::train::make_expo_ft(&cfg, layout)?;
+    let policy = expo_algos::Agent::acting_copy(&agent, args.seed)?;
+    drop(agent);
+    let mut opts = ReplicaOptions::loopback(args.port, learner);
+    opts.serve = serve_options(args)?;
+    opts.learner_api_key = args.api_key.clone();
+    opts.name = args.name.clone();
+    opts.poll_every = seconds(args.poll_every, "--poll-every")?;
+    let replica = Replica::bind(policy, &cfg, spec, act.dim(), opts)?;
+    let addr = replica.local_addr()?;
+    eprintln!(
+        "inference replica on ws://{addr}: / (openpi inference), /actor (forwarded to \
+         {learner}); weights from {learner}/weights"
+    );
+    replica.run()?;
+    Ok(())
+}
+
 pub fn serve(args: &ServeArgs) -> Result<()> {
+    if args.role == Role::Inference {
+        let learner = args
+            .learner
+            .as_deref()
+            .context("--role inference needs --learner ws://HOST:PORT")?;
+        return serve_replica(args, learner);
+    }
     let cfg = load_config(&args.config)?;
     let trainer = crate::train::open_run(
         cfg,
@@ -76,20 +158,11 @@ pub fn serve(args: &ServeArgs) -> Result<()> {
         },
         &expo_learner::train::make_expo_ft,
     )?;
-    let mut opts = ServeOptions::loopback(args.port);
-    opts.bind = SocketAddr::new(args.host, args.port);
-    opts.api_key = args.api_key.clone();
-    opts.dead_after = seconds(args.dead_after, "--dead-after")?;
-    opts.actor_grace = seconds(args.actor_grace, "--actor-grace")?;
-    opts.exit_when_done = !args.keep_serving;
-    if args.max_connections == 0 {
-        bail!("--max-connections must be at least 1");
-    }
-    opts.max_connections = args.max_connections;
-    let server = Server::bind(trainer, opts)?;
+    let server = Server::bind(trainer, serve_options(args)?)?;
     let addr = server.local_addr()?;
     eprintln!(
-        "serving on ws://{addr}: / (openpi inference), /actor (expo-ft act --server ws://{addr})"
+        "serving on ws://{addr}: / (openpi inference), /actor (expo-ft act --server ws://{addr}), \
+         /weights (expo-ft serve --role inference --learner ws://{addr})"
     );
     server.run()?;
     eprintln!("run finished; files in {}", args.out.display());
@@ -179,6 +252,7 @@ pub fn act(args: &ActArgs) -> Result<()> {
     let mut link = RemoteLink::connect(opts, args.first_episode)
         .with_context(|| format!("connecting to {}", args.server))?;
     let env = expo_learner::task::make_env(&cfg)?;
+    use expo_core::Env as _;
     let mut device_cfg = cfg.actor.device.clone();
     if let Some(d) = args.device {
         device_cfg.kind = d.into();

@@ -102,7 +102,7 @@ pub struct RemoteLink {
 }
 
 /// The server's answer, or why there is none.
-enum Failure {
+pub(crate) enum Failure {
     /// Connection-level: reconnect and retry.
     Conn(String),
     /// The server said no; retrying will not help.
@@ -141,47 +141,14 @@ impl RemoteLink {
 
     fn open(&self) -> Result<(Conn, Option<u64>), Failure> {
         let o = &self.opts;
-        let base = o.url.trim_end_matches('/');
-        let url = format!("{base}/actor");
-        let hostport = base
-            .strip_prefix("ws://")
-            .ok_or_else(|| Failure::Refused(format!("server URL {base} must start with ws://")))?;
-        let addr = hostport
-            .to_socket_addrs()
-            .map_err(|e| Failure::Conn(format!("resolve {hostport}: {e}")))?
-            .next()
-            .ok_or_else(|| Failure::Conn(format!("{hostport} resolves to nothing")))?;
-        let stream = TcpStream::connect_timeout(&addr, o.dead_after)
-            .map_err(|e| Failure::Conn(format!("connect {addr}: {e}")))?;
-        let _ = stream.set_read_timeout(Some(o.dead_after));
-        let _ = stream.set_write_timeout(Some(o.dead_after));
-        let mut req = url
-            .as_str()
-            .into_client_request()
-            .map_err(|e| Failure::Refused(format!("bad server URL {url}: {e}")))?;
-        if let Some(key) = &o.api_key {
-            let v = HeaderValue::from_str(&format!("Api-Key {key}"))
-                .map_err(|e| Failure::Refused(format!("API key: {e}")))?;
-            req.headers_mut().insert("Authorization", v);
-        }
-        let stream = Stream::with_deadline(stream, o.dead_after);
-        let (ws, _) =
-            tungstenite::client::client_with_config(req, stream, Some(ws_config(o.max_frame)))
-                .map_err(|e| match e {
-                    tungstenite::HandshakeError::Failure(tungstenite::Error::Http(r)) => {
-                        Failure::Refused(format!(
-                            "handshake refused with HTTP {}: {}",
-                            r.status(),
-                            r.body()
-                                .as_ref()
-                                .map(|b| String::from_utf8_lossy(b).into_owned())
-                                .unwrap_or_default()
-                        ))
-                    }
-                    other => Failure::Conn(format!("handshake: {other}")),
-                })?;
-        let mut conn =
-            Conn::new(ws, o.dead_after, o.ping_every).map_err(|e| Failure::Conn(e.to_string()))?;
+        let mut conn = dial(&Dial {
+            url: &o.url,
+            path: "/actor",
+            api_key: o.api_key.as_deref(),
+            max_frame: o.max_frame,
+            dead_after: o.dead_after,
+            ping_every: o.ping_every,
+        })?;
         let hello = ActorMessage::Hello {
             protocol: PROTOCOL_VERSION,
             fingerprint: o.fingerprint.clone(),
@@ -350,10 +317,79 @@ impl RemoteLink {
 
 /// Sends one message and waits for its reply, keeping the connection
 /// alive; a silent or closed server is a connection failure.
+/// Where and how to open a WebSocket to the server.
+pub(crate) struct Dial<'a> {
+    /// `ws://host:port`.
+    pub url: &'a str,
+    /// The route, e.g. `/actor`.
+    pub path: &'a str,
+    pub api_key: Option<&'a str>,
+    pub max_frame: usize,
+    pub dead_after: Duration,
+    pub ping_every: Duration,
+}
+
+/// Opens a WebSocket to `d.url` + `d.path` (with the API key when given);
+/// a refused handshake is [`Failure::Refused`], anything else a connection
+/// failure worth retrying.
+pub(crate) fn dial(d: &Dial<'_>) -> Result<Conn, Failure> {
+    let base = d.url.trim_end_matches('/');
+    let url = format!("{base}{}", d.path);
+    let hostport = base
+        .strip_prefix("ws://")
+        .ok_or_else(|| Failure::Refused(format!("server URL {base} must start with ws://")))?;
+    let addr = hostport
+        .to_socket_addrs()
+        .map_err(|e| Failure::Conn(format!("resolve {hostport}: {e}")))?
+        .next()
+        .ok_or_else(|| Failure::Conn(format!("{hostport} resolves to nothing")))?;
+    let stream = TcpStream::connect_timeout(&addr, d.dead_after)
+        .map_err(|e| Failure::Conn(format!("connect {addr}: {e}")))?;
+    let _ = stream.set_read_timeout(Some(d.dead_after));
+    let _ = stream.set_write_timeout(Some(d.dead_after));
+    let mut req = url
+        .as_str()
+        .into_client_request()
+        .map_err(|e| Failure::Refused(format!("bad server URL {url}: {e}")))?;
+    if let Some(key) = d.api_key {
+        let v = HeaderValue::from_str(&format!("Api-Key {key}"))
+            .map_err(|e| Failure::Refused(format!("API key: {e}")))?;
+        req.headers_mut().insert("Authorization", v);
+    }
+    let stream = Stream::with_deadline(stream, d.dead_after);
+    let (ws, _) =
+        tungstenite::client::client_with_config(req, stream, Some(ws_config(d.max_frame)))
+            .map_err(|e| match e {
+                tungstenite::HandshakeError::Failure(tungstenite::Error::Http(r)) => {
+                    Failure::Refused(format!(
+                        "handshake refused with HTTP {}: {}",
+                        r.status(),
+                        r.body()
+                            .as_ref()
+                            .map(|b| String::from_utf8_lossy(b).into_owned())
+                            .unwrap_or_default()
+                    ))
+                }
+                other => Failure::Conn(format!("handshake: {other}")),
+            })?;
+    Conn::new(ws, d.dead_after, d.ping_every).map_err(|e| Failure::Conn(e.to_string()))
+}
+
 fn roundtrip(
     conn: &mut Conn,
     msg: &ActorMessage,
     o: &ActorOptions,
+) -> Result<ServerMessage, Failure> {
+    request_reply(conn, msg, o.max_frame, o.reply_timeout)
+}
+
+/// Sends `msg` and waits up to `reply_timeout` for the server's reply
+/// (keepalives answered meanwhile).
+pub(crate) fn request_reply(
+    conn: &mut Conn,
+    msg: &ActorMessage,
+    max_frame: usize,
+    reply_timeout: Duration,
 ) -> Result<ServerMessage, Failure> {
     conn.send_binary(msg.encode())
         .map_err(|e| Failure::Conn(e.to_string()))?;
@@ -361,7 +397,7 @@ fn roundtrip(
     loop {
         match conn.poll() {
             Ok(Some(Message::Binary(b))) => {
-                return ServerMessage::decode(&b, o.max_frame)
+                return ServerMessage::decode(&b, max_frame)
                     .map_err(|e| Failure::Conn(format!("undecodable reply: {e}")))
             }
             Ok(Some(_)) => return Err(Failure::Conn("unexpected text frame".into())),
@@ -369,16 +405,16 @@ fn roundtrip(
             Err(ConnError::TooLarge(m)) => return Err(Failure::Refused(m)),
             Err(e) => return Err(Failure::Conn(e.to_string())),
         }
-        if started.elapsed() > o.reply_timeout {
+        if started.elapsed() > reply_timeout {
             return Err(Failure::Conn(format!(
                 "no reply within {:.0} s",
-                o.reply_timeout.as_secs_f64()
+                reply_timeout.as_secs_f64()
             )));
         }
     }
 }
 
-fn describe(m: &ServerMessage) -> String {
+pub(crate) fn describe(m: &ServerMessage) -> String {
     match m {
         ServerMessage::Error { code, message, .. } => format!("{code:?}: {message}"),
         other => format!("unexpected reply {other:?}"),

@@ -84,8 +84,9 @@ fn toml_of<T: serde::Serialize>(v: &T) -> String {
     toml::to_string(v).unwrap_or_default()
 }
 
-/// A request from a connection thread to the learner thread.
-enum Job {
+/// A request from a connection thread to the learner thread (or, in an
+/// inference replica, to its backend: see `crate::replica`).
+pub(crate) enum Job {
     Decide {
         obs: Observation,
         reply: Sender<Result<Decision, String>>,
@@ -96,7 +97,7 @@ enum Job {
         actor: String,
         generation: u64,
         session: Option<u64>,
-        reply: Sender<Result<Welcomed, String>>,
+        reply: Sender<Result<Welcomed, HelloRefused>>,
     },
     Actor {
         actor: String,
@@ -110,6 +111,26 @@ enum Job {
         generation: u64,
         last_heard: Instant,
     },
+    /// An inference replica asks for the acting weights newer than `have`.
+    Weights {
+        have: Option<u64>,
+        reply: Sender<Result<WeightsReply, String>>,
+    },
+}
+
+/// Why a hello gets no welcome.
+pub(crate) enum HelloRefused {
+    /// Sent to the actor, then the connection closes.
+    Reply(ServerMessage),
+    /// The connection closes without an answer, so the actor retries (a
+    /// replica whose learner cannot be reached right now).
+    Unreachable(String),
+}
+
+/// The answer to a [`Job::Weights`].
+pub(crate) enum WeightsReply {
+    Current(u64),
+    New(u64, Arc<Vec<u8>>),
 }
 
 pub struct Server {
@@ -213,37 +234,11 @@ impl Server {
             replan: self.replan,
             fingerprint: self.fingerprint.clone(),
             generations: self.generations.clone(),
+            role: Role::Learner,
         });
-        let live = Arc::new(AtomicUsize::new(0));
-        let mut backoff = AcceptBackoff::default();
-        while !self.stop.load(Ordering::SeqCst) && !self.learner.is_finished() {
-            match self.listener.accept() {
-                Ok((stream, peer)) => {
-                    backoff.ok();
-                    if live.load(Ordering::SeqCst) >= self.opts.max_connections {
-                        refuse_busy(stream, self.opts.max_connections);
-                        continue;
-                    }
-                    let ctx = ctx.clone();
-                    let jobs = self.jobs.clone();
-                    let stop = self.stop.clone();
-                    let slot = Slot::take(&live);
-                    let spawned = std::thread::Builder::new()
-                        .name(format!("conn-{peer}"))
-                        .spawn(move || {
-                            let _slot = slot;
-                            connection(stream, peer, &ctx, jobs, &stop)
-                        });
-                    if let Err(e) = spawned {
-                        eprintln!("cannot serve {peer}: {e}");
-                    }
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                Err(e) => backoff.failed(&e),
-            }
-        }
+        accept_loop(&self.listener, &ctx, &self.jobs, &self.stop, &|| {
+            self.learner.is_finished()
+        });
         self.stop.store(true, Ordering::SeqCst);
         drop(self.jobs);
         match self.learner.join() {
@@ -253,10 +248,51 @@ impl Server {
     }
 }
 
+/// Accepts connections, one thread each (at most `max_connections`), until
+/// `stop` is set or `done()` says so.
+pub(crate) fn accept_loop(
+    listener: &TcpListener,
+    ctx: &Arc<ConnCtx>,
+    jobs: &Sender<Job>,
+    stop: &Arc<AtomicBool>,
+    done: &dyn Fn() -> bool,
+) {
+    let live = Arc::new(AtomicUsize::new(0));
+    let mut backoff = AcceptBackoff::default();
+    while !stop.load(Ordering::SeqCst) && !done() {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                backoff.ok();
+                if live.load(Ordering::SeqCst) >= ctx.opts.max_connections {
+                    refuse_busy(stream, ctx.opts.max_connections);
+                    continue;
+                }
+                let ctx = ctx.clone();
+                let jobs = jobs.clone();
+                let stop = stop.clone();
+                let slot = Slot::take(&live);
+                let spawned = std::thread::Builder::new()
+                    .name(format!("conn-{peer}"))
+                    .spawn(move || {
+                        let _slot = slot;
+                        connection(stream, peer, &ctx, jobs, &stop)
+                    });
+                if let Err(e) = spawned {
+                    eprintln!("cannot serve {peer}: {e}");
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => backoff.failed(&e),
+        }
+    }
+}
+
 /// What the learner thread answers a hello with.
-struct Welcomed {
-    durable: Vec<(u64, u64)>,
-    next_episode: u64,
+pub(crate) struct Welcomed {
+    pub(crate) durable: Vec<(u64, u64)>,
+    pub(crate) next_episode: Option<u64>,
 }
 
 /// One of `max_connections`, held by a connection thread while it lives.
@@ -320,19 +356,30 @@ impl AcceptBackoff {
 }
 
 /// What every connection thread needs.
-struct ConnCtx {
-    opts: ServeOptions,
-    spec: ObservationSpec,
-    action_dim: usize,
-    replan: usize,
-    fingerprint: String,
-    generations: Arc<std::sync::Mutex<BTreeMap<String, u64>>>,
+pub(crate) struct ConnCtx {
+    pub(crate) opts: ServeOptions,
+    pub(crate) spec: ObservationSpec,
+    pub(crate) action_dim: usize,
+    pub(crate) replan: usize,
+    pub(crate) fingerprint: String,
+    pub(crate) generations: Arc<std::sync::Mutex<BTreeMap<String, u64>>>,
+    pub(crate) role: Role,
+}
+
+/// Which process the connections belong to.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Role {
+    /// The learner: every route, `/weights` included.
+    Learner,
+    /// An inference replica: `/` and `/actor` (forwarded to its learner).
+    Inference,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Route {
     Inference,
     Actor,
+    Weights,
 }
 
 fn connection(
@@ -367,10 +414,13 @@ fn connection(
         route = match req.uri().path() {
             "/" | "" => Route::Inference,
             "/actor" => Route::Actor,
+            "/weights" if ctx.role == Role::Learner => Route::Weights,
             other => {
-                let mut r = ErrorResponse::new(Some(format!(
-                    "no route {other}: use / (openpi inference) or /actor"
-                )));
+                let routes = match ctx.role {
+                    Role::Learner => "/ (openpi inference), /actor or /weights (replicas)",
+                    Role::Inference => "/ (openpi inference) or /actor",
+                };
+                let mut r = ErrorResponse::new(Some(format!("no route {other}: use {routes}")));
                 *r.status_mut() = StatusCode::NOT_FOUND;
                 return Err(r);
             }
@@ -398,6 +448,7 @@ fn connection(
     let result = match route {
         Route::Inference => inference(conn, ctx, &jobs, stop),
         Route::Actor => actor_route(conn, peer, ctx, &jobs, stop),
+        Route::Weights => weights_route(conn, peer, ctx, &jobs, stop),
     };
     if let Err(e) = result {
         eprintln!("{peer}: {e}");
@@ -661,13 +712,9 @@ fn serve_actor(
     .map_err(|_| ConnError::Other("the learner stopped".into()))?;
     let welcomed = match await_reply(conn, &rx, stop)? {
         Ok(w) => w,
-        Err(why) => {
-            // Fatal: the connection ends here.
-            return send_msg(
-                conn,
-                &ServerMessage::error(ErrorCode::NameInUse, &why, true),
-            );
-        }
+        // Fatal: the connection ends here.
+        Err(HelloRefused::Reply(m)) => return send_msg(conn, &m),
+        Err(HelloRefused::Unreachable(why)) => return Err(ConnError::Other(why)),
     };
     send_msg(
         conn,
@@ -675,7 +722,7 @@ fn serve_actor(
             protocol: PROTOCOL_VERSION,
             server: format!("expo-ft {}", env!("CARGO_PKG_VERSION")),
             durable: welcomed.durable,
-            next_episode: Some(welcomed.next_episode),
+            next_episode: welcomed.next_episode,
         },
     )?;
     while !stop.load(Ordering::SeqCst) {
@@ -807,6 +854,7 @@ fn learner_thread<A: Agent>(
     let mut gone: BTreeMap<String, Instant> = BTreeMap::new();
     // Live actor connections: name -> (generation, session).
     let mut connected: BTreeMap<String, (u64, Option<u64>)> = BTreeMap::new();
+    let mut snapshot = Snapshot::default();
     // Episodes reopened at start-up wait for their actors like ones whose
     // actor just vanished: closed as cut short if none comes back in time.
     for actor in trainer.open_remote_actors() {
@@ -861,7 +909,8 @@ fn learner_thread<A: Agent>(
                              actor process its own --actor name"
                         );
                         eprintln!("refused a second session for actor {actor}");
-                        let _ = reply.send(Err(why));
+                        let m = ServerMessage::error(ErrorCode::NameInUse, why, true);
+                        let _ = reply.send(Err(HelloRefused::Reply(m)));
                         continue;
                     }
                 }
@@ -871,7 +920,8 @@ fn learner_thread<A: Agent>(
                     Ok(s) => s,
                     Err(e) => {
                         eprintln!("actor {actor}: {e}");
-                        let _ = reply.send(Err(e.to_string()));
+                        let m = ServerMessage::error(ErrorCode::Internal, &e, true);
+                        let _ = reply.send(Err(HelloRefused::Reply(m)));
                         break Err(ServeError::Learner(e));
                     }
                 };
@@ -888,7 +938,7 @@ fn learner_thread<A: Agent>(
                     .collect();
                 let _ = reply.send(Ok(Welcomed {
                     durable,
-                    next_episode: started.next_episode,
+                    next_episode: Some(started.next_episode),
                 }));
             }
             Job::Gone {
@@ -900,6 +950,9 @@ fn learner_thread<A: Agent>(
                     connected.remove(&actor);
                     gone.insert(actor, last_heard);
                 }
+            }
+            Job::Weights { have, reply } => {
+                let _ = reply.send(snapshot.answer(&trainer, have));
             }
             Job::Actor { actor, msg, reply } => {
                 let out = handle(&mut trainer, &actor, msg, &mut stats);
@@ -937,6 +990,111 @@ fn learner_thread<A: Agent>(
     stop.store(true, Ordering::SeqCst);
     trainer.finish()?;
     result
+}
+
+/// The newest acting weights as replicas receive them, encoded once per
+/// version however many replicas ask.
+#[derive(Default)]
+struct Snapshot {
+    held: Option<(u64, Arc<Vec<u8>>)>,
+}
+
+impl Snapshot {
+    fn answer<A: Agent>(
+        &mut self,
+        trainer: &Trainer<A>,
+        have: Option<u64>,
+    ) -> Result<WeightsReply, String> {
+        let version = trainer.acting_version();
+        if have == Some(version) {
+            return Ok(WeightsReply::Current(version));
+        }
+        if self.held.as_ref().map(|h| h.0) != Some(version) {
+            let (v, bytes) = trainer.acting_weights().map_err(|e| e.to_string())?;
+            self.held = Some((v, Arc::new(bytes)));
+        }
+        match &self.held {
+            Some((v, _)) if have == Some(*v) => Ok(WeightsReply::Current(*v)),
+            Some((v, bytes)) => Ok(WeightsReply::New(*v, bytes.clone())),
+            None => Err("no acting weights".into()),
+        }
+    }
+}
+
+/// The `/weights` route: an inference replica's hello (same checks as an
+/// actor's), then `WeightsRequest`s answered with the acting weights that
+/// train whenever they are newer than the replica's.
+fn weights_route(
+    mut conn: Conn,
+    peer: SocketAddr,
+    ctx: &ConnCtx,
+    jobs: &Sender<Job>,
+    stop: &AtomicBool,
+) -> Result<(), ConnError> {
+    let hello = loop {
+        if stop.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        if let Some(m) = conn.poll()? {
+            break m;
+        }
+    };
+    let replica = match check_hello(&hello, ctx) {
+        Ok((name, _)) => name,
+        Err((code, why, reason)) => {
+            send_msg(&mut conn, &ServerMessage::error(code, why, true))?;
+            conn.close(reason);
+            return Ok(());
+        }
+    };
+    send_msg(
+        &mut conn,
+        &ServerMessage::Welcome {
+            protocol: PROTOCOL_VERSION,
+            server: format!("expo-ft {}", env!("CARGO_PKG_VERSION")),
+            durable: Vec::new(),
+            next_episode: None,
+        },
+    )?;
+    eprintln!("inference replica {replica} connected from {peer}");
+    while !stop.load(Ordering::SeqCst) {
+        let Some(msg) = conn.poll()? else { continue };
+        let msg = match &msg {
+            Message::Binary(b) => ActorMessage::decode(b, ctx.opts.max_frame),
+            _ => {
+                let e = "expected binary msgpack, got a text frame";
+                send_msg(
+                    &mut conn,
+                    &ServerMessage::error(ErrorCode::Malformed, e, false),
+                )?;
+                continue;
+            }
+        };
+        let reply = match msg {
+            Ok(ActorMessage::WeightsRequest { have }) => {
+                let (tx, rx) = mpsc::channel();
+                jobs.send(Job::Weights { have, reply: tx })
+                    .map_err(|_| ConnError::Other("the learner stopped".into()))?;
+                match await_reply(&mut conn, &rx, stop)? {
+                    Ok(WeightsReply::Current(version)) => ServerMessage::WeightsCurrent { version },
+                    Ok(WeightsReply::New(version, bytes)) => ServerMessage::Weights {
+                        version,
+                        safetensors: bytes.as_ref().clone(),
+                    },
+                    Err(e) => ServerMessage::error(ErrorCode::Internal, e, false),
+                }
+            }
+            Ok(ActorMessage::Ping { nonce }) => ServerMessage::Pong { nonce },
+            Ok(_) => ServerMessage::error(
+                ErrorCode::UnknownMessage,
+                "the /weights route takes WeightsRequest and Ping only",
+                false,
+            ),
+            Err(e) => ServerMessage::error(ErrorCode::Malformed, e, false),
+        };
+        send_msg(&mut conn, &reply)?;
+    }
+    Ok(())
 }
 
 fn handle<A: Agent>(
@@ -1095,6 +1253,7 @@ fn handle<A: Agent>(
         ActorMessage::Hello { .. }
         | ActorMessage::ChunkRequest { .. }
         | ActorMessage::Ping { .. }
+        | ActorMessage::WeightsRequest { .. }
         | ActorMessage::StatsRequest => ServerMessage::error(
             ErrorCode::Internal,
             "routed to the learner by mistake",

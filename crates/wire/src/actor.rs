@@ -70,6 +70,11 @@ pub enum ActorMessage {
     Ping { nonce: u64 },
     /// Asks for the run's and every actor's statistics; answered by `Stats`.
     StatsRequest,
+    /// On the `/weights` route (after `Hello`), from an inference replica:
+    /// the learner's acting weights if they are newer than the version the
+    /// replica holds (`None`: it holds none). Answered by `Weights`, or by
+    /// `WeightsCurrent` when `have` is the newest.
+    WeightsRequest { have: Option<u64> },
 }
 
 /// One actor's figures, as the server counts them.
@@ -184,6 +189,18 @@ pub enum ServerMessage {
         message: String,
         /// The server closes the connection after a fatal error.
         fatal: bool,
+    },
+    /// The acting weights that train (frozen base weights left out) after
+    /// `version` update rounds, as one safetensors buffer (names
+    /// `<store>/<variable>`).
+    Weights {
+        version: u64,
+        #[serde(with = "serde_bytes")]
+        safetensors: Vec<u8>,
+    },
+    /// The replica's weights are the newest.
+    WeightsCurrent {
+        version: u64,
     },
 }
 

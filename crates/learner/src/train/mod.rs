@@ -202,6 +202,26 @@ impl<A: Agent> Trainer<A> {
         }
     }
 
+    /// The acting weights that train (frozen base weights left out) as one
+    /// safetensors buffer, and the update rounds behind them: what an
+    /// inference replica receives. Under the asynchronous schedule they are
+    /// the published policy's, read whole under its lock.
+    pub fn acting_weights(&self) -> Result<(u64, Vec<u8>), LearnerError> {
+        match &self.updater {
+            Some(u) => {
+                let p = lock(&u.shared.policy);
+                let bytes = expo_algos::weights::encode(&p.trainable_weights())?;
+                Ok((p.version(), bytes))
+            }
+            None => {
+                let agent = self.agent();
+                let copy = agent.acting_copy(0)?;
+                let bytes = expo_algos::weights::encode(&copy.trainable_weights())?;
+                Ok((agent.updates(), bytes))
+            }
+        }
+    }
+
     pub fn state(&self) -> &TrainerState {
         &self.state
     }

@@ -67,6 +67,10 @@ pub fn bench_serve() -> Result<()> {
         openpi_route.push(t.elapsed().as_secs_f64() * 1e3);
     }
 
+    // An inference replica in front of the same learner: its first
+    // snapshot, its decisions, and steps forwarded through it.
+    let rep = bench_replica(&cfg, &url, &obs, reps)?;
+
     // Ingestion: batches of C steps, each acknowledged once fsynced.
     let ticket = link.begin_episode(&|_| 3)?;
     let step = StepRecord {
@@ -139,9 +143,118 @@ pub fn bench_serve() -> Result<()> {
         ticket.replan,
         steps as f64 / ingest
     );
+    println!(
+        "  replica: first snapshot ({:.1} MB of trainable weights, encode + send + load) in {:.0} ms",
+        rep.snapshot_mb, rep.first_snapshot_ms
+    );
+    let (am, ap) = quantiles(rep.actor_ms);
+    let (om, op) = quantiles(rep.openpi_ms);
+    println!("  replica decision over /actor:         median {am:>7.2} ms  p90 {ap:>7.2} ms");
+    println!("  replica decision over /:              median {om:>7.2} ms  p90 {op:>7.2} ms");
+    println!(
+        "  replica step forwarding (batches of {}, acknowledged by the learner): {:>7.0} steps/s",
+        cfg.agent.replan, rep.forward_steps_per_s
+    );
     println!("  dead peer dropped after:              {dead:>7.2} s (dead_after 5 s)");
     println!("  resume (open run with a {steps}-step open episode + bind): {resume:>6.2} s");
     Ok(())
+}
+
+/// What `bench serve` measures of an inference replica.
+struct ReplicaFigures {
+    snapshot_mb: f64,
+    first_snapshot_ms: f64,
+    actor_ms: Vec<f64>,
+    openpi_ms: Vec<f64>,
+    forward_steps_per_s: f64,
+}
+
+/// A replica of `cfg`'s policy in front of the learner at `url`: the time to
+/// its first snapshot, `reps` decisions over each of its routes, and 150
+/// batches of `C` steps forwarded (a second actor name, "bench-replica").
+fn bench_replica(
+    cfg: &TrainConfig,
+    url: &str,
+    obs: &Observation,
+    reps: usize,
+) -> Result<ReplicaFigures> {
+    use expo_algos::Published;
+    let env = CubePick::new(cfg.task.clone())?;
+    let layout = expo_algos::expo_ft::Layout::new(env.observation_spec(), env.action_spec());
+    let agent = expo_learner::train::make_expo_ft(cfg, layout)?;
+    let policy = agent.acting_copy(5)?;
+    let snapshot_mb = expo_algos::weights::encode(&policy.trainable_weights())?.len() as f64 / 1e6;
+    drop(agent);
+    let mut opts = expo_serve::ReplicaOptions::loopback(0, url);
+    opts.poll_every = Duration::from_millis(10);
+    let t = Instant::now();
+    let replica = expo_serve::Replica::bind(
+        policy,
+        cfg,
+        env.observation_spec().clone(),
+        env.action_spec().dim(),
+        opts,
+    )?;
+    let handle = replica.handle()?;
+    let thread = std::thread::spawn(move || replica.run());
+    while handle.version().is_none() {
+        if t.elapsed() > Duration::from_secs(60) {
+            anyhow::bail!("the replica got no weights from the learner within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let first_snapshot_ms = t.elapsed().as_secs_f64() * 1e3;
+    let rurl = format!("ws://{}", handle.addr);
+    let mut link = RemoteLink::connect(
+        ActorOptions::new(&rurl, "bench-replica", &fingerprint(cfg), cfg.agent.replan),
+        0,
+    )?;
+    let mut actor_ms = Vec::new();
+    for _ in 0..reps {
+        let t = Instant::now();
+        link.decide(obs)?;
+        actor_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let mut client = OpenpiClient::connect(&rurl, None)?;
+    let frame = openpi::observation_to_value(obs, &ObservationKeys::cube_pick(), Some("pick"))?;
+    let mut openpi_ms = Vec::new();
+    for _ in 0..reps {
+        let t = Instant::now();
+        client.infer(&frame)?;
+        openpi_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let ticket = link.begin_episode(&|_| 4)?;
+    let step = StepRecord {
+        observation: obs.clone(),
+        action: Action::zeros(5),
+        source: Source::Policy,
+        reward: 0.0,
+        terminated: false,
+        truncated: false,
+        success: false,
+    };
+    let batches = 150;
+    let t = Instant::now();
+    for _ in 0..batches {
+        for _ in 0..ticket.replan {
+            link.record(step.clone())?;
+        }
+        link.flush_steps()?;
+    }
+    let forward_steps_per_s = (batches * ticket.replan) as f64 / t.elapsed().as_secs_f64();
+    drop(link);
+    drop(client);
+    handle.stop();
+    thread
+        .join()
+        .map_err(|_| anyhow::anyhow!("replica thread panicked"))??;
+    Ok(ReplicaFigures {
+        snapshot_mb,
+        first_snapshot_ms,
+        actor_ms,
+        openpi_ms,
+        forward_steps_per_s,
+    })
 }
 
 /// A link that times every decision.

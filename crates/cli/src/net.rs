@@ -117,7 +117,6 @@ fn serve_replica(args: &ServeArgs, learner: &str) -> Result<()> {
     let cfg = load_config(&args.config)?;
     cfg.validate()?;
     let env = expo_learner::task::make_env(&cfg)?;
-    use expo_core::Env as _;
     let (spec, act) = (env.observation_spec().clone(), env.action_spec().clone());
     let layout = expo_algos::expo_ft::Layout::new(&spec, &act);
     let agent = expo_learner::train::make_expo_ft(&cfg, layout)?;
@@ -252,7 +251,6 @@ pub fn act(args: &ActArgs) -> Result<()> {
     let mut link = RemoteLink::connect(opts, args.first_episode)
         .with_context(|| format!("connecting to {}", args.server))?;
     let env = expo_learner::task::make_env(&cfg)?;
-    use expo_core::Env as _;
     let mut device_cfg = cfg.actor.device.clone();
     if let Some(d) = args.device {
         device_cfg.kind = d.into();

@@ -2,6 +2,7 @@
 //! agent of this test's own trains, checkpoints and resumes, and its
 //! figures reach `metrics.jsonl` under its own names.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use expo_algos::adam::Adam;
@@ -95,6 +96,21 @@ impl Published for MeanCopy {
     }
     fn copy_from(&mut self, other: &Self) -> Result<(), AgentError> {
         *self = other.clone();
+        Ok(())
+    }
+    fn trainable_weights(&self) -> BTreeMap<String, tch::Tensor> {
+        BTreeMap::from([("mean/action".to_string(), tch::Tensor::from_slice(&self.action))])
+    }
+    fn load_trainable_weights(
+        &mut self,
+        named: &BTreeMap<String, tch::Tensor>,
+        version: u64,
+    ) -> Result<(), AgentError> {
+        let t = named
+            .get("mean/action")
+            .ok_or_else(|| AgentError::Checkpoint("mean/action is missing".into()))?;
+        self.action = Vec::<f32>::try_from(t)?;
+        self.version = version;
         Ok(())
     }
 }

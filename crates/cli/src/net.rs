@@ -114,6 +114,9 @@ fn serve_replica(args: &ServeArgs, learner: &str) -> Result<()> {
     if args.resume || args.quarantine_damaged {
         bail!("--resume and --quarantine-damaged are the learner's: a replica keeps no run");
     }
+    if !learner.starts_with("ws://") {
+        bail!("--learner {learner} must be a ws://host:port URL");
+    }
     let cfg = load_config(&args.config)?;
     cfg.validate()?;
     let env = expo_learner::task::make_env(&cfg)?;

@@ -99,7 +99,10 @@ impl Published for MeanCopy {
         Ok(())
     }
     fn trainable_weights(&self) -> BTreeMap<String, tch::Tensor> {
-        BTreeMap::from([("mean/action".to_string(), tch::Tensor::from_slice(&self.action))])
+        BTreeMap::from([(
+            "mean/action".to_string(),
+            tch::Tensor::from_slice(&self.action),
+        )])
     }
     fn load_trainable_weights(
         &mut self,

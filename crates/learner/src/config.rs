@@ -420,6 +420,15 @@ mod tests {
         back.online.schedule = default.online.schedule.clone();
         back.online.updates_after_episodes = default.online.updates_after_episodes;
         assert_eq!(back, default);
+        let terminal = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/timeout-terminal.toml"
+        ))
+        .unwrap();
+        assert_eq!(terminal.agent.timeout, expo_replay::Timeout::Terminal);
+        assert_eq!(default.agent.timeout, expo_replay::Timeout::Bootstrap);
+        let mut back = terminal.clone();
+        back.agent.timeout = default.agent.timeout;
+        assert_eq!(back, default);
     }
 
     #[test]

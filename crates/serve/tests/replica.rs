@@ -43,8 +43,13 @@ struct Learner {
 
 /// The learner on loopback `port` (0: any), resuming the run in `dir`.
 fn start_learner(cfg: &TrainConfig, dir: &Path, port: u16) -> Learner {
+    start_learner_with(cfg, dir, port, None)
+}
+
+fn start_learner_with(cfg: &TrainConfig, dir: &Path, port: u16, key: Option<&str>) -> Learner {
     let trainer = Trainer::open(cfg.clone(), dir, true, false).unwrap();
     let mut opts = ServeOptions::loopback(port);
+    opts.api_key = key.map(str::to_string);
     opts.dead_after = Duration::from_secs(2);
     opts.ping_every = Duration::from_millis(200);
     // Kept serving after the run, so the test can compare versions.
@@ -82,12 +87,22 @@ impl RunningReplica {
 }
 
 fn start_replica(cfg: &TrainConfig, learner: &str, port: u16) -> RunningReplica {
+    start_replica_with(cfg, learner, port, None)
+}
+
+fn start_replica_with(
+    cfg: &TrainConfig,
+    learner: &str,
+    port: u16,
+    key: Option<&str>,
+) -> RunningReplica {
     let env = expo_learner::task::make_env(cfg).unwrap();
     let (spec, dim) = (env.observation_spec().clone(), env.action_spec().dim());
     let mut opts = ReplicaOptions::loopback(port, learner);
     opts.serve.dead_after = Duration::from_secs(2);
     opts.serve.ping_every = Duration::from_millis(200);
     opts.poll_every = Duration::from_millis(50);
+    opts.learner_api_key = key.map(str::to_string);
     let replica = Replica::bind(replica_policy(cfg, 3), cfg, spec, dim, opts).unwrap();
     let handle = replica.handle().unwrap();
     let thread = std::thread::spawn(move || replica.run());
@@ -347,6 +362,31 @@ fn a_replica_without_weights_refuses_to_act_and_says_why() {
     assert_eq!(replica.handle.version(), None);
     drop(ws);
     replica.stop();
+}
+
+#[test]
+fn a_replica_without_the_learners_api_key_gets_no_weights() {
+    let _t = torch_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(100);
+    let learner = start_learner_with(&cfg, dir.path(), 0, Some("s3cret"));
+    let url = format!("ws://{}", learner.addr);
+    let keyless = start_replica_with(&cfg, &url, 0, None);
+    let wrong = start_replica_with(&cfg, &url, 0, Some("guess"));
+    let right = start_replica_with(&cfg, &url, 0, Some("s3cret"));
+    wait_for(
+        "the keyed replica's snapshot",
+        Duration::from_secs(30),
+        || right.handle.version() == Some(0),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(keyless.handle.version(), None);
+    assert_eq!(wrong.handle.version(), None);
+    for r in [keyless, wrong, right] {
+        r.stop();
+    }
+    learner.handle.stop();
+    learner.thread.join().unwrap().unwrap();
 }
 
 #[test]

@@ -72,26 +72,7 @@ pub fn bench_serve() -> Result<()> {
     let rep = bench_replica(&cfg, &url, &obs, reps)?;
 
     // Ingestion: batches of C steps, each acknowledged once fsynced.
-    let ticket = link.begin_episode(&|_| 3)?;
-    let step = StepRecord {
-        observation: obs.clone(),
-        action: Action::zeros(5),
-        source: Source::Policy,
-        reward: 0.0,
-        terminated: false,
-        truncated: false,
-        success: false,
-    };
-    let batches = 150;
-    let t = Instant::now();
-    for _ in 0..batches {
-        for _ in 0..ticket.replan {
-            link.record(step.clone())?;
-        }
-        link.flush_steps()?;
-    }
-    let ingest = t.elapsed().as_secs_f64();
-    let steps = batches * ticket.replan;
+    let (steps, ingest) = ingest_steps(&mut link, &obs, 3)?;
 
     // A peer that stops answering: time until the server hangs up.
     let mut silent = TcpStream::connect(handle.addr)?;
@@ -140,7 +121,7 @@ pub fn bench_serve() -> Result<()> {
     println!("  decision over / (openpi round trip):  median {om:>7.2} ms  p90 {op:>7.2} ms");
     println!(
         "  step ingestion (batches of {}, fsync per batch): {:>7.0} steps/s ({steps} steps in {ingest:.2} s)",
-        ticket.replan,
+        cfg.agent.replan,
         steps as f64 / ingest
     );
     println!(
@@ -158,6 +139,30 @@ pub fn bench_serve() -> Result<()> {
     println!("  dead peer dropped after:              {dead:>7.2} s (dead_after 5 s)");
     println!("  resume (open run with a {steps}-step open episode + bind): {resume:>6.2} s");
     Ok(())
+}
+
+/// 150 batches of `C` steps of `obs` into a new episode (seeded `seed`), each
+/// batch sent and acknowledged before the next: (steps, seconds).
+fn ingest_steps(link: &mut RemoteLink, obs: &Observation, seed: u64) -> Result<(usize, f64)> {
+    let ticket = link.begin_episode(&|_| seed)?;
+    let step = StepRecord {
+        observation: obs.clone(),
+        action: Action::zeros(5),
+        source: Source::Policy,
+        reward: 0.0,
+        terminated: false,
+        truncated: false,
+        success: false,
+    };
+    let batches = 150;
+    let t = Instant::now();
+    for _ in 0..batches {
+        for _ in 0..ticket.replan {
+            link.record(step.clone())?;
+        }
+        link.flush_steps()?;
+    }
+    Ok((batches * ticket.replan, t.elapsed().as_secs_f64()))
 }
 
 /// What `bench serve` measures of an inference replica.
@@ -223,25 +228,8 @@ fn bench_replica(
         client.infer(&frame)?;
         openpi_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let ticket = link.begin_episode(&|_| 4)?;
-    let step = StepRecord {
-        observation: obs.clone(),
-        action: Action::zeros(5),
-        source: Source::Policy,
-        reward: 0.0,
-        terminated: false,
-        truncated: false,
-        success: false,
-    };
-    let batches = 150;
-    let t = Instant::now();
-    for _ in 0..batches {
-        for _ in 0..ticket.replan {
-            link.record(step.clone())?;
-        }
-        link.flush_steps()?;
-    }
-    let forward_steps_per_s = (batches * ticket.replan) as f64 / t.elapsed().as_secs_f64();
+    let (steps, seconds) = ingest_steps(&mut link, obs, 4)?;
+    let forward_steps_per_s = steps as f64 / seconds;
     drop(link);
     drop(client);
     handle.stop();

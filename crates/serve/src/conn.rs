@@ -244,6 +244,12 @@ impl Conn {
 
     /// Closes politely (best effort).
     pub(crate) fn close(mut self, reason: &str) {
+        self.close_ref(reason);
+    }
+
+    /// [`Conn::close`] for a connection the caller still holds (it is
+    /// dropped later).
+    pub(crate) fn close_ref(&mut self, reason: &str) {
         let frame = tungstenite::protocol::CloseFrame {
             code: tungstenite::protocol::frame::coding::CloseCode::Policy,
             reason: reason.chars().take(100).collect::<String>().into(),

@@ -34,7 +34,7 @@ use expo_wire::actor::{ActorMessage, ErrorCode, ServerMessage, PROTOCOL_VERSION}
 use crate::client::{describe, dial, request_reply, Dial, Failure};
 use crate::conn::Conn;
 use crate::server::{
-    accept_loop, fingerprint, ConnCtx, HelloRefused, Job, Role, ServeOptions, Welcomed,
+    accept_loop, fingerprint, listen, ConnCtx, HelloRefused, Job, Role, ServeOptions, Welcomed,
 };
 use crate::ServeError;
 
@@ -172,13 +172,6 @@ impl<P: Published> Replica<P> {
         opts: ReplicaOptions,
     ) -> Result<Self, ServeError> {
         let so = &opts.serve;
-        if !so.bind.ip().is_loopback() && so.api_key.as_deref().is_none_or(str::is_empty) {
-            return Err(ServeError::Config(format!(
-                "listening on {} (not loopback) requires an API key (--api-key or \
-                 EXPO_FT_API_KEY); clients send it as `Authorization: Api-Key <key>`",
-                so.bind
-            )));
-        }
         if !opts.learner.starts_with("ws://") {
             return Err(ServeError::Config(format!(
                 "--learner {} must be a ws://host:port URL",
@@ -186,14 +179,7 @@ impl<P: Published> Replica<P> {
             )));
         }
         so.observation_keys.check(&spec)?;
-        let listener = TcpListener::bind(so.bind).map_err(|e| ServeError::Io {
-            what: format!("bind {}", so.bind),
-            source: e,
-        })?;
-        listener.set_nonblocking(true).map_err(|e| ServeError::Io {
-            what: "listener".into(),
-            source: e,
-        })?;
+        let listener = listen(so)?;
         let fingerprint = fingerprint(cfg);
         let ctx = Arc::new(ConnCtx {
             opts: so.clone(),

@@ -164,21 +164,7 @@ impl Server {
     /// starts the learner thread. Refuses a non-loopback address without an
     /// API key.
     pub fn bind<A: Agent>(mut trainer: Trainer<A>, opts: ServeOptions) -> Result<Self, ServeError> {
-        if !opts.bind.ip().is_loopback() && opts.api_key.as_deref().is_none_or(str::is_empty) {
-            return Err(ServeError::Config(format!(
-                "listening on {} (not loopback) requires an API key (--api-key or \
-                 EXPO_FT_API_KEY); clients send it as `Authorization: Api-Key <key>`",
-                opts.bind
-            )));
-        }
-        let listener = TcpListener::bind(opts.bind).map_err(|e| ServeError::Io {
-            what: format!("bind {}", opts.bind),
-            source: e,
-        })?;
-        listener.set_nonblocking(true).map_err(|e| ServeError::Io {
-            what: "listener".into(),
-            source: e,
-        })?;
+        let listener = listen(&opts)?;
         trainer.prepare()?;
         let cfg = trainer.config().clone();
         let (spec, action_dim) = {
@@ -246,6 +232,27 @@ impl Server {
             Err(_) => Err(ServeError::LearnerGone),
         }
     }
+}
+
+/// A non-blocking listener on `opts.bind`; anything but loopback without an
+/// API key is refused.
+pub(crate) fn listen(opts: &ServeOptions) -> Result<TcpListener, ServeError> {
+    if !opts.bind.ip().is_loopback() && opts.api_key.as_deref().is_none_or(str::is_empty) {
+        return Err(ServeError::Config(format!(
+            "listening on {} (not loopback) requires an API key (--api-key or \
+             EXPO_FT_API_KEY); clients send it as `Authorization: Api-Key <key>`",
+            opts.bind
+        )));
+    }
+    let listener = TcpListener::bind(opts.bind).map_err(|e| ServeError::Io {
+        what: format!("bind {}", opts.bind),
+        source: e,
+    })?;
+    listener.set_nonblocking(true).map_err(|e| ServeError::Io {
+        what: "listener".into(),
+        source: e,
+    })?;
+    Ok(listener)
 }
 
 /// Accepts connections, one thread each (at most `max_connections`), until
@@ -589,22 +596,8 @@ fn actor_route(
     jobs: &Sender<Job>,
     stop: &AtomicBool,
 ) -> Result<(), ConnError> {
-    // Hello, within dead_after.
-    let hello = loop {
-        if stop.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        if let Some(m) = conn.poll()? {
-            break m;
-        }
-    };
-    let (actor, session) = match check_hello(&hello, ctx) {
-        Ok(who) => who,
-        Err((code, why, reason)) => {
-            send_msg(&mut conn, &ServerMessage::error(code, why, true))?;
-            conn.close(reason);
-            return Ok(());
-        }
+    let Some((actor, session)) = read_hello(&mut conn, ctx, stop)? else {
+        return Ok(());
     };
     let generation = {
         let mut gens = ctx.generations.lock().unwrap_or_else(|e| e.into_inner());
@@ -627,6 +620,31 @@ fn actor_route(
         Err(e) => {
             eprintln!("actor {actor} dropped: {e}");
             Err(e)
+        }
+    }
+}
+
+/// The first message (within `dead_after`), checked: the peer's name and
+/// session, or `None` once a refusal was sent (or the server is stopping).
+fn read_hello(
+    conn: &mut Conn,
+    ctx: &ConnCtx,
+    stop: &AtomicBool,
+) -> Result<Option<(String, Option<u64>)>, ConnError> {
+    let hello = loop {
+        if stop.load(Ordering::SeqCst) {
+            return Ok(None);
+        }
+        if let Some(m) = conn.poll()? {
+            break m;
+        }
+    };
+    match check_hello(&hello, ctx) {
+        Ok(who) => Ok(Some(who)),
+        Err((code, why, reason)) => {
+            send_msg(conn, &ServerMessage::error(code, why, true))?;
+            conn.close_ref(reason);
+            Ok(None)
         }
     }
 }
@@ -1031,21 +1049,8 @@ fn weights_route(
     jobs: &Sender<Job>,
     stop: &AtomicBool,
 ) -> Result<(), ConnError> {
-    let hello = loop {
-        if stop.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        if let Some(m) = conn.poll()? {
-            break m;
-        }
-    };
-    let replica = match check_hello(&hello, ctx) {
-        Ok((name, _)) => name,
-        Err((code, why, reason)) => {
-            send_msg(&mut conn, &ServerMessage::error(code, why, true))?;
-            conn.close(reason);
-            return Ok(());
-        }
+    let Some((replica, _)) = read_hello(&mut conn, ctx, stop)? else {
+        return Ok(());
     };
     send_msg(
         &mut conn,

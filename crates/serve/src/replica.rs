@@ -34,7 +34,8 @@ use expo_wire::actor::{ActorMessage, ErrorCode, ServerMessage, PROTOCOL_VERSION}
 use crate::client::{describe, dial, request_reply, Dial, Failure};
 use crate::conn::Conn;
 use crate::server::{
-    accept_loop, fingerprint, listen, ConnCtx, HelloRefused, Job, Role, ServeOptions, Welcomed,
+    accept_loop, fingerprint, listen, name_in_use, ConnCtx, HelloRefused, Job, Role, ServeOptions,
+    Welcomed,
 };
 use crate::ServeError;
 
@@ -318,12 +319,7 @@ fn backend<P: Published>(
             } => {
                 if let Some(live) = forwarders.get(&actor) {
                     if live.session.is_some() && live.session != session {
-                        let why = format!(
-                            "actor name {actor} is in use by another live session; give each \
-                             actor process its own --actor name"
-                        );
-                        let m = ServerMessage::error(ErrorCode::NameInUse, why, true);
-                        let _ = reply.send(Err(HelloRefused::Reply(m)));
+                        let _ = reply.send(Err(name_in_use(&actor)));
                         continue;
                     }
                 }

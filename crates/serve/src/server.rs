@@ -127,6 +127,15 @@ pub(crate) enum HelloRefused {
     Unreachable(String),
 }
 
+/// The refusal of a second live session under `actor`'s name.
+pub(crate) fn name_in_use(actor: &str) -> HelloRefused {
+    let why = format!(
+        "actor name {actor} is in use by another live session; give each actor process its \
+         own --actor name"
+    );
+    HelloRefused::Reply(ServerMessage::error(ErrorCode::NameInUse, why, true))
+}
+
 /// The answer to a [`Job::Weights`].
 pub(crate) enum WeightsReply {
     Current(u64),
@@ -922,13 +931,8 @@ fn learner_thread<A: Agent>(
             } => {
                 if let Some(&(_, Some(live))) = connected.get(&actor) {
                     if session != Some(live) {
-                        let why = format!(
-                            "actor name {actor} is in use by another live session; give each \
-                             actor process its own --actor name"
-                        );
                         eprintln!("refused a second session for actor {actor}");
-                        let m = ServerMessage::error(ErrorCode::NameInUse, why, true);
-                        let _ = reply.send(Err(HelloRefused::Reply(m)));
+                        let _ = reply.send(Err(name_in_use(&actor)));
                         continue;
                     }
                 }

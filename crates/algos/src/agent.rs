@@ -96,6 +96,21 @@ pub trait Agent: Policy + Send + 'static {
     fn frozen_base(&self) -> Option<FrozenBase> {
         None
     }
+    /// Data-parallel learning over `group`: the weights become rank 0's,
+    /// every optimiser averages its gradients over the ranks before each
+    /// step, and minibatches come from a stream of this rank's own (seeded
+    /// by `seed` and the rank). Methods that do not learn data-parallel
+    /// say so.
+    fn join_group(
+        &mut self,
+        group: std::sync::Arc<expo_dist::ProcessGroup>,
+        seed: u64,
+    ) -> Result<(), AgentError> {
+        let _ = (group, seed);
+        Err(AgentError::Config(
+            "this method does not learn data-parallel (EXPO-FT does): run it as one process".into(),
+        ))
+    }
 }
 
 /// A store's frozen weights and the base checkpoint they come from (see

@@ -1661,6 +1661,13 @@ impl Agent for ExpoFt {
         ExpoFt::restore_counters(self, AgentCounters::from_json(counters)?);
         Ok(())
     }
+    fn join_group(
+        &mut self,
+        group: std::sync::Arc<expo_dist::ProcessGroup>,
+        seed: u64,
+    ) -> Result<(), AgentError> {
+        ExpoFt::join_group(self, group, seed)
+    }
     fn frozen_base(&self) -> Option<FrozenBase> {
         let (checkpoint, sha256) = self.base_source.clone()?;
         (!self.frozen.is_empty()).then(|| FrozenBase {

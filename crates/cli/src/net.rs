@@ -141,6 +141,13 @@ fn serve_replica(args: &ServeArgs, learner: &str) -> Result<()> {
 }
 
 pub fn serve(args: &ServeArgs) -> Result<()> {
+    if expo_dist::Rendezvous::from_env()?.is_some_and(|r| r.world > 1) {
+        anyhow::bail!(
+            "serve runs as one process (WORLD_SIZE > 1 is set): a data-parallel learner is \
+             `expo-ft train` under torchrun's variables, each rank with its own actor; put \
+             inference replicas (`serve --role inference`) in front of a learner for more robots"
+        );
+    }
     if args.role == Role::Inference {
         let learner = args
             .learner

@@ -62,27 +62,56 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         quarantine_damaged: args.quarantine_damaged,
         progress: !args.quiet,
     };
+    // Under torchrun's variables (WORLD_SIZE > 1) this process is one rank
+    // of a data-parallel run: rank 0 in --out, rank r in --out/ranks/r.
+    let rendezvous = expo_dist::Rendezvous::from_env()?.filter(|r| r.world > 1);
+    let out = match &rendezvous {
+        Some(r) if r.rank > 0 => args.out.join("ranks").join(r.rank.to_string()),
+        _ => args.out.clone(),
+    };
     // A resumed run goes on with its own method, whatever --config says
     // (a differing --config is refused by `open_run`).
-    let algorithm = match checkpoint::locate(&args.out.join("checkpoint")) {
+    let algorithm = match checkpoint::locate(&out.join("checkpoint")) {
         Some(dir) if args.resume => checkpoint::load_config(&dir)?.algorithm,
         _ => cfg.algorithm,
     };
+    let how = Opening {
+        progress: how.progress && rendezvous.as_ref().is_none_or(|r| r.rank == 0),
+        ..how
+    };
     match algorithm {
         Algorithm::ExpoFt => {
-            let trainer = open_run(cfg, &args.out, how, &expo_learner::train::make_expo_ft)?;
-            run_and_report(trainer, args)
+            let trainer = open_run(cfg, &out, how, &expo_learner::train::make_expo_ft)?;
+            run_and_report(trainer, args, &out, rendezvous.as_ref())
         }
         Algorithm::HilSerl | Algorithm::Dsrl => {
-            let trainer = open_run(cfg, &args.out, how, &expo_learner::train::make_sac)?;
-            run_and_report(trainer, args)
+            let trainer = open_run(cfg, &out, how, &expo_learner::train::make_sac)?;
+            run_and_report(trainer, args, &out, rendezvous.as_ref())
         }
     }
 }
 
-/// Runs an opened trainer to its end (or `--stop-after-episodes`) and prints
-/// the summary.
-fn run_and_report<A: Agent>(mut trainer: Trainer<A>, args: &TrainArgs) -> Result<()> {
+/// Runs an opened trainer (joined to the group of `rendezvous`, if any) to
+/// its end (or `--stop-after-episodes`) and prints the summary.
+fn run_and_report<A: Agent>(
+    mut trainer: Trainer<A>,
+    args: &TrainArgs,
+    out: &Path,
+    rendezvous: Option<&expo_dist::Rendezvous>,
+) -> Result<()> {
+    if let Some(r) = rendezvous {
+        let timeout = std::time::Duration::from_secs_f64(trainer.config().dist.timeout_s);
+        eprintln!(
+            "rank {} of {}: joining the group at {}:{} (run directory {})",
+            r.rank,
+            r.world,
+            r.addr,
+            r.port,
+            out.display()
+        );
+        let group = expo_dist::ProcessGroup::new(r, timeout)?;
+        trainer.join(std::sync::Arc::new(group))?;
+    }
     let s = trainer.run(Limits {
         episodes: args.stop_after_episodes,
     })?;
@@ -90,7 +119,13 @@ fn run_and_report<A: Agent>(mut trainer: Trainer<A>, args: &TrainArgs) -> Result
         e.as_ref()
             .map_or("-".to_string(), |e| format!("{}/{}", e.successes, e.trials))
     };
-    println!("run:            {}", args.out.display());
+    println!("run:            {}", out.display());
+    if let Some(r) = rendezvous {
+        println!(
+            "rank:           {} of {} (rank 0 evaluates)",
+            r.rank, r.world
+        );
+    }
     println!("SFT policy:     {}", fmt(&s.sft));
     println!("latest eval:    {}", fmt(&s.last));
     let hz = trainer.control_hz();
@@ -120,7 +155,7 @@ fn run_and_report<A: Agent>(mut trainer: Trainer<A>, args: &TrainArgs) -> Result
     );
     println!(
         "files:          metrics.jsonl, evals.jsonl, curves.png, tb/ (TensorBoard), checkpoint/ in {}",
-        args.out.display()
+        out.display()
     );
     Ok(())
 }

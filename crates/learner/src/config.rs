@@ -54,6 +54,10 @@ pub struct TrainConfig {
     /// is then unused; configs/train-pool-shot.toml is its preset).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub pool_shot: Option<PoolShotConfig>,
+    /// Data-parallel runs (`expo-ft train` under torchrun's variables):
+    /// how long a rank waits for the others.
+    #[serde(skip_serializing_if = "is_default")]
+    pub dist: crate::dist::DistConfig,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -331,6 +335,7 @@ impl TrainConfig {
         self.human
             .validate()
             .map_err(|e| LearnerError::Config(format!("human: {e}")))?;
+        self.dist.validate()?;
         self.agent
             .validate()
             .map_err(|e| LearnerError::Config(format!("agent: {e}")))?;

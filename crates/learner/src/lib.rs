@@ -3,6 +3,7 @@
 pub mod actor;
 pub mod checkpoint;
 pub mod config;
+pub mod dist;
 pub mod metrics;
 pub mod plot;
 pub mod sampling;

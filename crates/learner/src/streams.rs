@@ -29,3 +29,6 @@ pub const STREAM_EXPERT: u64 = 5;
 pub const STREAM_ACTING: u64 = 6;
 /// Evaluation policies.
 pub const STREAM_EVAL: u64 = 7;
+/// Env episodes and the simulated human of data-parallel ranks other
+/// than rank 0 (indexed by rank), and their SFT minibatches (by rank + 2^32).
+pub const STREAM_RANK: u64 = 8;

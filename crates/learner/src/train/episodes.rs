@@ -192,6 +192,22 @@ impl<A: Agent> Trainer<A> {
         }
         ep.steps.push(step);
         self.state.online_steps += 1;
+        if let Some(d) = &self.dist {
+            // Data-parallel: a gate at every `every`-th step of this rank's
+            // own; the round runs on every rank or on none.
+            if let Schedule::PerStep { every } = self.cfg.online.schedule {
+                if self.state.online_steps.is_multiple_of(every as u64) {
+                    let g = d.gate(self.state.updates_from_step.is_some(), false, false)?;
+                    if g.any_stopped {
+                        self.peer_stopped = Some(self.peer_stopped == Some(true) || g.any_done);
+                    }
+                    if g.round {
+                        self.update_rounds(1)?;
+                    }
+                }
+            }
+            return Ok(());
+        }
         match (&mut self.updater, &self.cfg.online.schedule) {
             (Some(u), _) => {
                 u.shared

@@ -80,6 +80,10 @@ impl<A: Agent> Trainer<A> {
 
     /// Evaluates the current policy; true when every trial succeeded.
     pub(super) fn evaluate_now(&mut self) -> Result<bool, LearnerError> {
+        if !self.leads() {
+            // Data-parallel: rank 0 evaluates the weights every rank shares.
+            return Ok(false);
+        }
         if self
             .state
             .evals

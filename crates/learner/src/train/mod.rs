@@ -40,7 +40,7 @@ use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
 use crate::sampling::{sample_batch, Draw};
 pub use crate::state::{EvalRecord, Phase, TrainerState};
-use crate::streams::{mix, STREAM_ACTING, STREAM_DEMO, STREAM_EVAL, STREAM_EXPERT};
+use crate::streams::{mix, STREAM_ACTING, STREAM_DEMO, STREAM_EVAL, STREAM_EXPERT, STREAM_RANK};
 use crate::updater::{lock, read, write, Plan, Sampling, Updater};
 use crate::{checkpoint, LearnerError, TrainConfig};
 
@@ -174,6 +174,11 @@ pub struct Trainer<A: Agent = ExpoFt> {
     /// Limits of this process's `run`.
     limits: Limits,
     episodes_here: u64,
+    /// This run's place in a data-parallel group ([`Trainer::join`]).
+    dist: Option<crate::dist::Rank>,
+    /// Another rank has stopped (`Some(true)`: its budget spent): this one
+    /// stops after its episode in progress.
+    peer_stopped: Option<bool>,
     /// `<run>/LOCK`, held while this trainer lives: one writer per run
     /// directory (the kernel releases it if the process dies).
     _run_lock: std::fs::File,
@@ -389,14 +394,84 @@ impl<A: Agent> Trainer<A> {
                     Some(s) => Box::new(s.clone()),
                     None => make_env(&self.cfg)?,
                 };
-                let device = build_device(&self.cfg.actor.device, &self.cfg.human, self.cfg.seed)?;
-                Actor::new(env, &self.cfg.actor, device, self.cfg.seed)?
+                let seed = self.acting_seed();
+                let device = build_device(&self.cfg.actor.device, &self.cfg.human, seed)?;
+                Actor::new(env, &self.cfg.actor, device, seed)?
             }
         };
         let result = self.online_loop(&mut actor);
         self.actor = Some(actor);
         result?;
+        if self.peer_stopped == Some(true) && self.state.phase == Phase::Online {
+            self.finish_online()?;
+        }
+        self.leave_group()?;
         self.finish()
+    }
+
+    /// Makes this run one rank of a data-parallel group (see
+    /// [`crate::dist`]): every rank must open the same config; each has its
+    /// own run directory. Call before [`Self::run`].
+    pub fn join(&mut self, group: Arc<expo_dist::ProcessGroup>) -> Result<(), LearnerError> {
+        if self.dist.is_some() {
+            return Err(LearnerError::Config(
+                "this run has joined a process group already".into(),
+            ));
+        }
+        if !matches!(self.cfg.online.schedule, Schedule::PerStep { .. }) {
+            return Err(LearnerError::Config(format!(
+                "data-parallel training keeps its ranks in step with the per-step schedule; \
+                 online.schedule is {:?}: use {{ kind = \"per-step\", every = N }}",
+                self.cfg.online.schedule
+            )));
+        }
+        let phase = match self.state.phase {
+            Phase::Sft => 0,
+            Phase::Online => 1,
+            Phase::Done => 2,
+        };
+        let toml = self.cfg.to_toml()?;
+        let rank = crate::dist::join(&mut *lock(&self.agent), group, &toml, phase, self.cfg.seed)?;
+        if !rank.leads() {
+            // One progress bar per terminal: rank 0's.
+            if let Some(bar) = self.bar.take() {
+                bar.finish_and_clear();
+            }
+        }
+        self.dist = Some(rank);
+        Ok(())
+    }
+
+    /// This run's rank and the group's size, when it has joined one.
+    pub fn rank(&self) -> Option<(usize, usize)> {
+        self.dist.as_ref().map(|d| (d.rank(), d.world()))
+    }
+
+    /// Whether this process evaluates (always, but on data-parallel ranks
+    /// other than rank 0).
+    fn leads(&self) -> bool {
+        self.dist.as_ref().is_none_or(|d| d.leads())
+    }
+
+    /// The seed of this run's env episodes and simulated human: the
+    /// config's, but on data-parallel ranks other than rank 0 (each its
+    /// own, so the ranks practise on different starts).
+    fn acting_seed(&self) -> u64 {
+        match &self.dist {
+            Some(d) if !d.leads() => mix(self.cfg.seed, STREAM_RANK, d.rank() as u64),
+            _ => self.cfg.seed,
+        }
+    }
+
+    /// Data-parallel: answers the other ranks' gates until every rank has
+    /// stopped (see [`crate::dist`]).
+    fn leave_group(&mut self) -> Result<(), LearnerError> {
+        let Some(d) = &self.dist else {
+            return Ok(());
+        };
+        let done = self.state.phase == Phase::Done;
+        while !d.gate(false, true, done)?.all_stopped {}
+        Ok(())
     }
 
     /// Demonstrations and SFT, unless the run is past them: what comes
@@ -419,12 +494,17 @@ impl<A: Agent> Trainer<A> {
     pub fn done_or_finish(&mut self) -> Result<bool, LearnerError> {
         self.check_updater()?;
         if self.state.phase == Phase::Online && self.state.online_steps >= self.cfg.online.steps {
-            self.stop_updater()?;
-            self.evaluate_now()?;
-            self.state.phase = Phase::Done;
-            self.checkpoint()?;
+            self.finish_online()?;
         }
         Ok(self.state.phase == Phase::Done)
+    }
+
+    /// The online phase's end: a last evaluation and checkpoint.
+    fn finish_online(&mut self) -> Result<(), LearnerError> {
+        self.stop_updater()?;
+        self.evaluate_now()?;
+        self.state.phase = Phase::Done;
+        self.checkpoint()
     }
 
     /// Clears the progress bar, draws the curves, and sums the run up.
@@ -468,6 +548,10 @@ impl<A: Agent> Trainer<A> {
                 .episodes
                 .is_some_and(|n| self.episodes_here >= n)
             {
+                break;
+            }
+            if self.peer_stopped.is_some() {
+                self.say("another rank has stopped: this one stops too".into());
                 break;
             }
         }

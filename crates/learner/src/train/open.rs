@@ -206,6 +206,8 @@ impl<A: Agent> Trainer<A> {
             sessions: BTreeMap::new(),
             limits: Limits::default(),
             episodes_here: 0,
+            dist: None,
+            peer_stopped: None,
             _run_lock: run_lock,
         })
     }

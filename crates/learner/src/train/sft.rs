@@ -145,14 +145,27 @@ impl<A: Agent> Trainer<A> {
         let mut agent = lock(&self.agent);
         let cameras = agent.layout().cameras.clone();
         let n = self.cfg.agent.batch_size;
+        // Data-parallel: each rank draws its own minibatches (the steps
+        // average their gradients over the ranks).
+        let mut rank_rng = self.dist.as_ref().map(|d| {
+            rand::SeedableRng::seed_from_u64(mix(
+                self.cfg.seed,
+                STREAM_RANK,
+                (1 << 32) + d.rank() as u64,
+            ))
+        });
         let mut loss = 0.0;
         for i in 0..steps {
+            let rng: &mut rand_chacha::ChaCha8Rng = match rank_rng.as_mut() {
+                Some(r) => r,
+                None => agent.rng(),
+            };
             let batch = sample_batch(
                 &read(&self.buffer),
                 &spec,
                 Draw::From(SampleFrom::Demonstrations),
                 &cameras,
-                agent.rng(),
+                rng,
                 n,
             )?;
             loss = agent.imitation_step(&batch)?;
@@ -165,6 +178,14 @@ impl<A: Agent> Trainer<A> {
         }
         if let Some(b) = bar {
             b.finish_and_clear();
+        }
+        if !self.leads() {
+            drop(agent);
+            self.say(format!(
+                "SFT ({steps} steps, final loss {loss:.4}); rank 0 evaluates"
+            ));
+            self.state.phase = Phase::Online;
+            return self.checkpoint();
         }
         let out = evaluate(&mut *agent, &mut self.eval_env, self.cfg.eval.trials, true)?;
         drop(agent);

@@ -169,9 +169,15 @@ fn a_rank_that_stops_stops_the_other_and_both_resume_in_step() {
     }
     // Both resume (each from its own checkpoint: rank 0's learner state
     // wins) and finish in step.
+    resume_both_to_the_end(&dirs);
+}
+
+/// Resumes both ranks from their directories to the end of the run; they
+/// finish with one set of weights.
+fn resume_both_to_the_end(dirs: &[PathBuf; 2]) -> Vec<RankEnd> {
     let ends = two_ranks(
         [TrainConfig::default(), TrainConfig::default()],
-        &dirs,
+        dirs,
         true,
         [Limits::default(); 2],
     );
@@ -181,6 +187,7 @@ fn a_rank_that_stops_stops_the_other_and_both_resume_in_step() {
         assert_eq!(e.phase, Phase::Done);
         assert!(e.online_steps >= 60);
     }
+    ends
 }
 
 #[test]
@@ -203,16 +210,9 @@ fn ranks_resumed_from_checkpoints_of_different_rounds_take_rank_0s_learner_state
     };
     assert_eq!(alone(&dirs[0]), 0);
     assert!(alone(&dirs[1]) > 0);
-    let ends = two_ranks(
-        [TrainConfig::default(), TrainConfig::default()],
-        &dirs,
-        true,
-        [Limits::default(); 2],
-    );
-    let ends: Vec<RankEnd> = ends.into_iter().map(|e| e.unwrap()).collect();
     // Had rank 1 kept its own moments or counters, the weights or the
-    // round counts would differ now.
-    assert_one_set_of_weights(&ends[0], &ends[1]);
+    // round counts would differ at the end.
+    let ends = resume_both_to_the_end(&dirs);
     assert!(ends[0].updates > 0);
 }
 

@@ -425,6 +425,13 @@ impl<A: Agent> Trainer<A> {
                 self.cfg.online.schedule
             )));
         }
+        if self.cfg.device != crate::config::ComputeDevice::Cpu {
+            return Err(LearnerError::Config(format!(
+                "data-parallel training runs on the CPU over Gloo; device = {:?} would need an \
+                 NCCL group, which is not built",
+                self.cfg.device
+            )));
+        }
         let phase = match self.state.phase {
             Phase::Sft => 0,
             Phase::Online => 1,

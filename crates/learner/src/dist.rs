@@ -3,7 +3,7 @@
 //! and run directory, and one set of networks learns from all of them.
 //!
 //! - **Joining** ([`join`]): the ranks check that they run the same config
-//!   and stand in the same phase, then every rank takes rank 0's learner
+//!   and that all or none are still in SFT, then every rank takes rank 0's learner
 //!   state (weights, optimiser moments and steps, counters); from then on
 //!   each optimiser step averages its gradients over the ranks
 //!   ([`Agent::join_group`]).
@@ -102,12 +102,14 @@ impl Rank {
             .all_reduce_mean(std::slice::from_ref(&t))
             .map_err(expo_algos::AgentError::from)?;
         let mean = Vec::<f64>::try_from(&t).map_err(torch)?;
-        // Means of 0/1 flags: exactly 1 when every rank said 1.
+        // Means of 0/1 flags are multiples of 1/world: half a step from 0
+        // or 1 tells "any" and "all" apart whatever the rounding.
+        let half = 0.5 / self.world() as f64;
         Ok(Gate {
-            round: mean[0] >= 1.0,
-            any_stopped: mean[1] > 0.0,
-            any_done: mean[2] > 0.0,
-            all_stopped: mean[1] >= 1.0,
+            round: mean[0] > 1.0 - half,
+            any_stopped: mean[1] > half,
+            any_done: mean[2] > half,
+            all_stopped: mean[1] > 1.0 - half,
         })
     }
 }
@@ -138,13 +140,13 @@ fn agree(group: &ProcessGroup, values: &[i64]) -> Result<(Vec<i64>, bool), Learn
 }
 
 /// Joins `agent` to `group` as one rank of a run: checks that every rank
-/// has the same config (`config_toml`) and phase, then gives every rank
+/// has the same config (`config_toml`) and that all or none are `in_sft`, then gives every rank
 /// rank 0's learner state and keeps the optimisers averaging gradients.
 pub fn join<A: Agent>(
     agent: &mut A,
     group: Arc<ProcessGroup>,
     config_toml: &str,
-    phase: u8,
+    in_sft: bool,
     seed: u64,
 ) -> Result<Rank, LearnerError> {
     let dist = |e: expo_dist::DistError| LearnerError::Agent(e.into());
@@ -158,13 +160,20 @@ pub fn join<A: Agent>(
             format!("rank {rank}: this rank's config differs from rank 0's: give every rank the same --config and --seed")
         }));
     }
-    let (root, differs) = agree(&group, &[i64::from(phase)])?;
+    // SFT's steps are collectives too: every rank or none still in it (a
+    // rank done with the online phase beside ones in it just stops them).
+    let (root, differs) = agree(&group, &[i64::from(in_sft)])?;
     if differs {
+        let stage = |sft: bool| if sft { "still in SFT" } else { "past SFT" };
+        let whose = if root[0] == i64::from(in_sft) {
+            format!("another rank is {}", stage(!in_sft))
+        } else {
+            format!("this rank is {}", stage(in_sft))
+        };
         return Err(LearnerError::Config(format!(
-            "rank {rank}: the ranks stand in different phases of the run (rank 0 in phase {}, \
-             this rank in {phase}): resume every rank from checkpoints of the same run, or start \
-             them all afresh",
-            root[0]
+            "rank {rank}: rank 0 is {} and {whose}: resume every rank from checkpoints of the \
+             same run, or start them all afresh",
+            stage(root[0] == 1)
         )));
     }
     // The counters first (the updates they hold seed each rank's batches).

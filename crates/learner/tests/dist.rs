@@ -217,6 +217,30 @@ fn ranks_resumed_from_checkpoints_of_different_rounds_take_rank_0s_learner_state
 }
 
 #[test]
+fn ranks_in_sft_and_past_it_refuse_to_train_together() {
+    assert!(expo_dist::has_gloo(), "built without Gloo's headers");
+    let root = tempfile::tempdir().unwrap();
+    let dirs = [root.path().join("r0"), root.path().join("r1")];
+    // Rank 1's directory is past SFT (one episode alone); rank 0's is new.
+    let mut t = Trainer::open(dp_config(), &dirs[1], false, false).unwrap();
+    t.run(Limits { episodes: Some(1) }).unwrap();
+    drop(t);
+    let ends = two_ranks(
+        [dp_config(), dp_config()],
+        &dirs,
+        true,
+        [Limits::default(); 2],
+    );
+    let errs: Vec<String> = ends.into_iter().map(|e| e.err().unwrap()).collect();
+    assert!(
+        errs[0].contains("rank 0 is still in SFT and another rank is past SFT"),
+        "{}",
+        errs[0]
+    );
+    assert!(errs[1].contains("this rank is past SFT"), "{}", errs[1]);
+}
+
+#[test]
 fn ranks_with_different_configs_refuse_to_train_together() {
     assert!(expo_dist::has_gloo(), "built without Gloo's headers");
     let root = tempfile::tempdir().unwrap();

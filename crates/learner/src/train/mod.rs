@@ -432,13 +432,9 @@ impl<A: Agent> Trainer<A> {
                 self.cfg.device
             )));
         }
-        let phase = match self.state.phase {
-            Phase::Sft => 0,
-            Phase::Online => 1,
-            Phase::Done => 2,
-        };
+        let in_sft = self.state.phase == Phase::Sft;
         let toml = self.cfg.to_toml()?;
-        let rank = crate::dist::join(&mut *lock(&self.agent), group, &toml, phase, self.cfg.seed)?;
+        let rank = crate::dist::join(&mut *lock(&self.agent), group, &toml, in_sft, self.cfg.seed)?;
         if !rank.leads() {
             // One progress bar per terminal: rank 0's.
             if let Some(bar) = self.bar.take() {

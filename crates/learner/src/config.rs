@@ -434,6 +434,13 @@ mod tests {
         let mut back = terminal.clone();
         back.agent.timeout = default.agent.timeout;
         assert_eq!(back, default);
+        let camera =
+            TrainConfig::from_toml(include_str!("../../../configs/ablations/camera-96.toml"))
+                .unwrap();
+        assert_eq!((camera.task.image_size, default.task.image_size), (96, 64));
+        let mut back = camera.clone();
+        back.task.image_size = default.task.image_size;
+        assert_eq!(back, default);
     }
 
     #[test]

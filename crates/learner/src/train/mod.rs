@@ -387,6 +387,7 @@ impl<A: Agent> Trainer<A> {
         self.prepare()?;
         self.limits = limits;
         self.episodes_here = 0;
+        self.peer_stopped = None;
         let mut actor = match self.actor.take() {
             Some(a) => a,
             None => {

@@ -112,6 +112,16 @@ impl Rendezvous {
         let Some(world) = var("WORLD_SIZE") else {
             return Ok(None);
         };
+        // torchrun's agent holds a store on MASTER_PORT and has its workers
+        // join it; here rank 0 hosts the store itself, so it could not.
+        if var("TORCHELASTIC_USE_AGENT_STORE").is_some_and(|v| v.trim() == "True") {
+            return Err(DistError::Config(
+                "launched by torchrun, whose agent holds the rendezvous store on MASTER_PORT: \
+                 expo-dist's rank 0 hosts its own, so start each rank yourself with \
+                 MASTER_ADDR, MASTER_PORT, RANK and WORLD_SIZE set (docs/scale.md)"
+                    .into(),
+            ));
+        }
         let num = |name: &str, text: Option<String>| -> Result<u64, DistError> {
             let text = text
                 .ok_or_else(|| DistError::Config(format!("WORLD_SIZE is set but {name} is not")))?;

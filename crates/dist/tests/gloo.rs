@@ -182,6 +182,15 @@ fn torchruns_variables_are_read_and_bad_ones_named() {
             &[("WORLD_SIZE", "2"), ("RANK", "0"), ("MASTER_PORT", "70000")][..],
             "1..65535",
         ),
+        (
+            &[
+                ("WORLD_SIZE", "2"),
+                ("RANK", "0"),
+                ("MASTER_PORT", "29500"),
+                ("TORCHELASTIC_USE_AGENT_STORE", "True"),
+            ][..],
+            "launched by torchrun",
+        ),
     ] {
         let owned: Vec<(String, String)> = bad
             .iter()

@@ -391,56 +391,60 @@ mod tests {
         );
     }
 
+    /// Parses an ablation preset and checks that putting back the default's
+    /// values of its one setting (`restore`) gives the default; returns the
+    /// preset for checks of that setting.
+    fn preset_differing_only_in(
+        text: &str,
+        restore: impl Fn(&mut TrainConfig, &TrainConfig),
+    ) -> TrainConfig {
+        let default = TrainConfig::default();
+        let preset = TrainConfig::from_toml(text).unwrap();
+        let mut back = preset.clone();
+        restore(&mut back, &default);
+        assert_eq!(back, default);
+        preset
+    }
+
     #[test]
     fn each_ablation_preset_differs_from_the_default_in_its_one_setting() {
         let default = TrainConfig::default();
-        let fading =
-            TrainConfig::from_toml(include_str!("../../../configs/ablations/fading-human.toml"))
-                .unwrap();
+        let fading = preset_differing_only_in(
+            include_str!("../../../configs/ablations/fading-human.toml"),
+            |c, d| c.human.mode = d.human.mode,
+        );
         assert_eq!(fading.human.mode, expo_sim::HumanMode::Fading);
-        let mut back = fading.clone();
-        back.human.mode = default.human.mode;
-        assert_eq!(back, default);
-        let lifted = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/adaptive-lifted.toml"
-        ))
-        .unwrap();
+        let lifted = preset_differing_only_in(
+            include_str!("../../../configs/ablations/adaptive-lifted.toml"),
+            |c, d| c.human.hand_back = d.human.hand_back,
+        );
         assert_eq!(lifted.human.hand_back, expo_sim::HandBack::Lifted);
-        let mut back = lifted.clone();
-        back.human.hand_back = default.human.hand_back;
-        assert_eq!(back, default);
-        let watch =
-            TrainConfig::from_toml(include_str!("../../../configs/ablations/watch-always.toml"))
-                .unwrap();
+        let watch = preset_differing_only_in(
+            include_str!("../../../configs/ablations/watch-always.toml"),
+            |c, d| c.human.watch = d.human.watch,
+        );
         assert_eq!(watch.human.watch, expo_sim::Watch::Always);
         assert_eq!(default.human.watch, expo_sim::Watch::RecentFailures);
-        let mut back = watch.clone();
-        back.human.watch = default.human.watch;
-        assert_eq!(back, default);
-        let rate = TrainConfig::from_toml(include_str!("../../../configs/ablations/rate-40.toml"))
-            .unwrap();
+        let rate = preset_differing_only_in(
+            include_str!("../../../configs/ablations/rate-40.toml"),
+            |c, d| {
+                c.online.schedule = d.online.schedule.clone();
+                c.online.updates_after_episodes = d.online.updates_after_episodes;
+            },
+        );
         assert_eq!(rate.online.schedule, Schedule::PerStep { every: 40 });
         assert_eq!(rate.online.updates_after_episodes, 0);
-        let mut back = rate.clone();
-        back.online.schedule = default.online.schedule.clone();
-        back.online.updates_after_episodes = default.online.updates_after_episodes;
-        assert_eq!(back, default);
-        let terminal = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/timeout-terminal.toml"
-        ))
-        .unwrap();
+        let terminal = preset_differing_only_in(
+            include_str!("../../../configs/ablations/timeout-terminal.toml"),
+            |c, d| c.agent.timeout = d.agent.timeout,
+        );
         assert_eq!(terminal.agent.timeout, expo_replay::Timeout::Terminal);
         assert_eq!(default.agent.timeout, expo_replay::Timeout::Bootstrap);
-        let mut back = terminal.clone();
-        back.agent.timeout = default.agent.timeout;
-        assert_eq!(back, default);
-        let camera =
-            TrainConfig::from_toml(include_str!("../../../configs/ablations/camera-96.toml"))
-                .unwrap();
+        let camera = preset_differing_only_in(
+            include_str!("../../../configs/ablations/camera-96.toml"),
+            |c, d| c.task.image_size = d.task.image_size,
+        );
         assert_eq!((camera.task.image_size, default.task.image_size), (96, 64));
-        let mut back = camera.clone();
-        back.task.image_size = default.task.image_size;
-        assert_eq!(back, default);
     }
 
     #[test]

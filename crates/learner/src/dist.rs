@@ -98,9 +98,7 @@ impl Rank {
     pub fn gate(&self, want_round: bool, stopped: bool, done: bool) -> Result<Gate, LearnerError> {
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let t = Tensor::from_slice(&[flag(want_round), flag(stopped), flag(done)]);
-        self.group
-            .all_reduce_mean(std::slice::from_ref(&t))
-            .map_err(expo_algos::AgentError::from)?;
+        self.group.all_reduce_mean(std::slice::from_ref(&t))?;
         let mean = Vec::<f64>::try_from(&t).map_err(torch)?;
         // Means of 0/1 flags are multiples of 1/world: half a step from 0
         // or 1 tells "any" and "all" apart whatever the rounding.
@@ -125,17 +123,19 @@ fn fingerprint(text: &str) -> u64 {
     })
 }
 
-/// Broadcasts `values` from rank 0 and says, on every rank, whether any
-/// rank's own differed from rank 0's.
-fn agree(group: &ProcessGroup, values: &[i64]) -> Result<(Vec<i64>, bool), LearnerError> {
-    let dist = |e: expo_dist::DistError| LearnerError::Agent(e.into());
+/// Rank 0's `values`, on every rank (every rank passes as many).
+fn from_root(group: &ProcessGroup, values: &[i64]) -> Result<Vec<i64>, LearnerError> {
     let t = Tensor::from_slice(values);
-    group.broadcast(std::slice::from_ref(&t), 0).map_err(dist)?;
-    let root = Vec::<i64>::try_from(&t).map_err(torch)?;
+    group.broadcast(std::slice::from_ref(&t), 0)?;
+    Vec::<i64>::try_from(&t).map_err(torch)
+}
+
+/// Rank 0's `values`, and whether any rank's own differed from them (on
+/// every rank).
+fn agree(group: &ProcessGroup, values: &[i64]) -> Result<(Vec<i64>, bool), LearnerError> {
+    let root = from_root(group, values)?;
     let differs = Tensor::from_slice(&[if root == values { 0.0f64 } else { 1.0 }]);
-    group
-        .all_reduce_mean(std::slice::from_ref(&differs))
-        .map_err(dist)?;
+    group.all_reduce_mean(std::slice::from_ref(&differs))?;
     Ok((root, f64::try_from(&differs).map_err(torch)? > 0.0))
 }
 
@@ -149,7 +149,6 @@ pub fn join<A: Agent>(
     in_sft: bool,
     seed: u64,
 ) -> Result<Rank, LearnerError> {
-    let dist = |e: expo_dist::DistError| LearnerError::Agent(e.into());
     let rank = group.rank();
     let fp = fingerprint(config_toml);
     let (root, differs) = agree(&group, &[fp as i64])?;
@@ -179,15 +178,11 @@ pub fn join<A: Agent>(
     // The counters first (the updates they hold seed each rank's batches).
     let counters = serde_json::to_vec(&agent.counters())
         .map_err(|e| LearnerError::Checkpoint(format!("the agent's counters as JSON: {e}")))?;
-    let len = Tensor::from_slice(&[counters.len() as i64]);
-    group
-        .broadcast(std::slice::from_ref(&len), 0)
-        .map_err(dist)?;
-    let len = i64::try_from(&len).map_err(torch)? as usize;
+    let len = from_root(&group, &[counters.len() as i64])?[0] as usize;
     let mut bytes = counters;
     bytes.resize(len, 0);
     let t = Tensor::from_slice(&bytes);
-    group.broadcast(std::slice::from_ref(&t), 0).map_err(dist)?;
+    group.broadcast(std::slice::from_ref(&t), 0)?;
     let bytes = Vec::<u8>::try_from(&t).map_err(torch)?;
     let value: serde_json::Value = serde_json::from_slice(&bytes)
         .map_err(|e| LearnerError::Checkpoint(format!("rank 0's counters: {e}")))?;
@@ -196,19 +191,16 @@ pub fn join<A: Agent>(
     // own order in every process).
     let mut opts: Vec<_> = agent.optimizers_mut();
     opts.sort_by(|a, b| a.0.cmp(b.0));
-    let mut steps = Vec::new();
-    for (_, opt) in &opts {
-        let (state, step) = opt.state();
+    // The moment buffers are shared with the optimisers: broadcast in place.
+    let states: Vec<_> = opts.iter().map(|(_, opt)| opt.state()).collect();
+    for (state, _) in &states {
         let tensors: Vec<Tensor> = state.values().map(|t| t.shallow_clone()).collect();
-        group.broadcast(&tensors, 0).map_err(dist)?;
-        steps.push(step as i64);
+        group.broadcast(&tensors, 0)?;
     }
-    let t = Tensor::from_slice(&steps);
-    group.broadcast(std::slice::from_ref(&t), 0).map_err(dist)?;
-    let steps = Vec::<i64>::try_from(&t).map_err(torch)?;
-    for ((_, opt), step) in opts.iter_mut().zip(steps) {
-        let (state, _) = opt.state();
-        opt.load_state(&state, step as u64)?;
+    let steps: Vec<i64> = states.iter().map(|(_, step)| *step as i64).collect();
+    let steps = from_root(&group, &steps)?;
+    for (((_, opt), (state, _)), step) in opts.iter_mut().zip(&states).zip(steps) {
+        opt.load_state(state, step as u64)?;
     }
     // The weights (frozen base weights stay each rank's own, from the same
     // file), then gradient averaging from here on.

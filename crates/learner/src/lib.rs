@@ -51,6 +51,14 @@ pub enum LearnerError {
     Hil(#[from] expo_hil::HilError),
 }
 
+/// A collective of a data-parallel run failed (through the agent's error,
+/// where the optimisers' own collectives report theirs too).
+impl From<expo_dist::DistError> for LearnerError {
+    fn from(e: expo_dist::DistError) -> Self {
+        Self::Agent(e.into())
+    }
+}
+
 impl LearnerError {
     /// The replay holds an episode file damaged past a torn write (see
     /// [`train::quarantine_damaged`] for the way forward).

@@ -445,6 +445,30 @@ mod tests {
             |c, d| c.task.image_size = d.task.image_size,
         );
         assert_eq!((camera.task.image_size, default.task.image_size), (96, 64));
+        let stem3 = preset_differing_only_in(
+            include_str!("../../../configs/ablations/camera-96-stem3.toml"),
+            |c, d| {
+                c.task.image_size = d.task.image_size;
+                c.agent.critic_encoder.image = d.agent.critic_encoder.image.clone();
+                c.agent.base.encoder.image = d.agent.base.encoder.image.clone();
+            },
+        );
+        for image in [
+            &stem3.agent.critic_encoder.image,
+            &stem3.agent.base.encoder.image,
+        ] {
+            assert_eq!((image.stem_kernel, image.stem_stride), (5, 3));
+            // 96x96 through the 5x5 stride-3 stem lands on the default's 32x32
+            // map, so the stages cost what they cost at 64x64: only the stem
+            // (2 x 5x5x3x16 against 2 x 3x3x3x16 multiply-adds per output) differs.
+            let stem = |k: f64| 2.0 * k * k * 3.0 * 16.0 * 32.0 * 32.0;
+            let default_image = &default.agent.critic_encoder.image;
+            assert_eq!(
+                image.conv_flops(96, 96) - stem(5.0),
+                default_image.conv_flops(64, 64) - stem(3.0)
+            );
+        }
+        assert_eq!(stem3.task.image_size, 96);
     }
 
     #[test]

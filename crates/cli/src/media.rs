@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use expo_core::{Episode, Image, Observation, Source};
+use expo_learner::train::EvalEvent;
 use expo_replay::store::{read_episode_file, EpisodeFile};
 
 #[derive(Args)]
@@ -52,11 +53,7 @@ pub fn render_episode(args: &RenderArgs) -> Result<()> {
         frames.push(compose(&s.observation, args.scale, source_color(s.source))?);
     }
     if let Some(obs) = &final_obs {
-        let color = if success {
-            [40, 200, 80]
-        } else {
-            [200, 40, 40]
-        };
+        let color = if success { SUCCESS } else { FAILURE };
         frames.push(compose(obs, args.scale, color)?);
     }
     if frames.is_empty() {
@@ -77,6 +74,80 @@ pub fn render_episode(args: &RenderArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+/// Strip colours of a trial's last frame.
+const SUCCESS: [u8; 3] = [40, 200, 80];
+const FAILURE: [u8; 3] = [200, 40, 40];
+
+/// `expo-ft eval --failure-gifs DIR`: keeps the frames of the trial in
+/// progress and writes each failed trial to `DIR/trial-NNN.gif` (the
+/// evaluation seed's index; both cameras side by side, upscaled 3x, the last
+/// frame's strip red).
+pub struct FailureGifs {
+    dir: PathBuf,
+    frames: Vec<Image>,
+    written: Vec<PathBuf>,
+    error: Option<anyhow::Error>,
+}
+
+impl FailureGifs {
+    pub fn new(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            frames: Vec::new(),
+            written: Vec::new(),
+            error: None,
+        })
+    }
+
+    /// Takes one evaluation event; the first error stops all drawing and is
+    /// returned by [`FailureGifs::finish`].
+    pub fn observe(&mut self, event: EvalEvent<'_>) {
+        if self.error.is_none() {
+            if let Err(e) = self.take(event) {
+                self.error = Some(e);
+            }
+        }
+    }
+
+    fn take(&mut self, event: EvalEvent<'_>) -> Result<()> {
+        match event {
+            EvalEvent::Observation { observation, .. } => {
+                let policy = source_color(Source::Policy);
+                self.frames.push(compose(observation, 3, policy)?);
+            }
+            EvalEvent::End { trial, success, .. } => {
+                let mut frames = std::mem::take(&mut self.frames);
+                if !success {
+                    if let Some(last) = frames.last_mut() {
+                        paint_strip(last, FAILURE);
+                    }
+                    let path = self.dir.join(format!("trial-{trial:03}.gif"));
+                    write_gif(&path, &frames, 10)?;
+                    self.written.push(path);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The GIFs written, or the first error met.
+    pub fn finish(self) -> Result<Vec<PathBuf>> {
+        match self.error {
+            Some(e) => Err(e),
+            None => Ok(self.written),
+        }
+    }
+}
+
+/// Repaints the status strip under a [`compose`]d frame.
+fn paint_strip(frame: &mut Image, strip: [u8; 3]) {
+    let start = (frame.height.saturating_sub(STRIP) * frame.width * 3) as usize;
+    for px in frame.data[start..].chunks_exact_mut(3) {
+        px.copy_from_slice(&strip);
+    }
 }
 
 /// Strip colour: who chose the action shown in the frame.

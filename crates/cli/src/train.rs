@@ -7,8 +7,9 @@ use clap::Args;
 use expo_algos::expo_ft::Layout;
 use expo_algos::{Agent, Algorithm};
 use expo_core::Env;
+use expo_learner::train::evaluate_observed;
 use expo_learner::train::MakeAgent;
-use expo_learner::{checkpoint, evaluate, Limits, TrainConfig, Trainer};
+use expo_learner::{checkpoint, Limits, TrainConfig, Trainer};
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -173,6 +174,10 @@ pub struct EvalArgs {
     /// Also write the result as JSON here (written whole or not at all).
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Write a GIF of every failed trial into this directory
+    /// (`trial-NNN.gif`: both cameras side by side, the last frame's strip red).
+    #[arg(long)]
+    pub failure_gifs: Option<PathBuf>,
 }
 
 pub fn eval(args: &EvalArgs) -> Result<()> {
@@ -186,7 +191,23 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let mut env = expo_learner::task::make_env(&cfg)?;
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let (mut policy, state) = expo_learner::train::load_policy(&dir, &cfg, layout)?;
-    let out = evaluate(&mut *policy, &mut *env, args.trials, args.base_only)?;
+    let mut gifs = args
+        .failure_gifs
+        .as_deref()
+        .map(crate::media::FailureGifs::new)
+        .transpose()?;
+    let out = evaluate_observed(
+        &mut *policy,
+        &mut *env,
+        args.trials,
+        args.base_only,
+        &mut |event| {
+            if let Some(g) = gifs.as_mut() {
+                g.observe(event);
+            }
+        },
+    )?;
+    let gifs = gifs.map(|g| g.finish()).transpose()?;
     // Task progress, where the env is a built-in sim (read from its state).
     let progress = match env.sim().and_then(expo_sim::scripted) {
         Some(task) => format!(
@@ -235,6 +256,13 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             "failed trials (evaluation seed {} + index; best progress): {}",
             expo_learner::train::EVAL_SEED_BASE,
             list.join(", ")
+        );
+    }
+    if let (Some(paths), Some(dir)) = (gifs, &args.failure_gifs) {
+        println!(
+            "wrote {} GIF(s) of the failed trials to {}",
+            paths.len(),
+            dir.display()
         );
     }
     Ok(())

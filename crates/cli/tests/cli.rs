@@ -171,6 +171,43 @@ fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
     ]);
     assert!(ok, "{text}");
     assert!(text.contains("/2 successes"), "{text}");
+    // --failure-gifs draws exactly the failed trials it lists.
+    let gifs = tmp.path().join("gifs");
+    let (ok, text) = expo_ft(&[
+        "eval",
+        "--checkpoint",
+        out.join("checkpoint").to_str().unwrap(),
+        "--trials",
+        "3",
+        "--failure-gifs",
+        gifs.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let successes: usize = text.split('/').next().unwrap().trim().parse().unwrap();
+    let listed: Vec<String> = text
+        .lines()
+        .find(|l| l.starts_with("failed trials"))
+        .map(|l| {
+            let list = l.split("): ").nth(1).unwrap();
+            list.split(", ")
+                .map(|t| {
+                    let i: usize = t.split(' ').next().unwrap().parse().unwrap();
+                    format!("trial-{i:03}.gif")
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut drawn: Vec<String> = std::fs::read_dir(&gifs)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    drawn.sort();
+    assert_eq!(drawn, listed, "{text}");
+    assert_eq!(drawn.len(), 3 - successes, "{text}");
+    for name in &drawn {
+        let bytes = std::fs::read(gifs.join(name)).unwrap();
+        assert_eq!(&bytes[..6], b"GIF89a", "{name}");
+    }
     let (ok, text) = expo_ft(&["eval", "--checkpoint", tmp.path().to_str().unwrap()]);
     assert!(!ok && text.contains("holds no checkpoint"), "{text}");
 

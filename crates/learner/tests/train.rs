@@ -8,7 +8,8 @@ use std::sync::{Mutex, MutexGuard};
 use expo_algos::expo_ft::{ExpoFt, Layout};
 use expo_core::Env;
 use expo_learner::metrics::read_lines;
-use expo_learner::{checkpoint, evaluate, Limits, Schedule, TrainConfig, Trainer};
+use expo_learner::train::{evaluate_observed, EvalEvent};
+use expo_learner::{checkpoint, Limits, Schedule, TrainConfig, Trainer};
 use expo_sim::CubePick;
 use tch::Tensor;
 
@@ -258,7 +259,29 @@ fn sft_on_an_easy_task_measurably_improves_the_policy() {
     let layout = Layout::new(env.observation_spec(), env.action_spec());
     let mut untrained = ExpoFt::new(cfg.agent.clone(), layout, cfg.seed, tch::Device::Cpu).unwrap();
     let mut eval_env = CubePick::new(cfg.task.clone()).unwrap();
-    let before = evaluate(&mut untrained, &mut eval_env, cfg.eval.trials, true).unwrap();
+    // The observed evaluation shows every observation of every trial and
+    // each trial's end, in order, agreeing with the outcome it returns.
+    let (mut frames, mut ends) = (0usize, Vec::new());
+    let before = evaluate_observed(
+        &mut untrained,
+        &mut eval_env,
+        cfg.eval.trials,
+        true,
+        &mut |event| match event {
+            EvalEvent::Observation { trial, .. } => {
+                assert_eq!(trial, ends.len());
+                frames += 1;
+            }
+            EvalEvent::End { trial, success, .. } => ends.push((trial, success)),
+        },
+    )
+    .unwrap();
+    assert_eq!(ends.len(), cfg.eval.trials);
+    assert!(ends.iter().enumerate().all(|(i, (t, _))| i == *t));
+    assert_eq!(ends.iter().filter(|(_, ok)| *ok).count(), before.successes);
+    // One observation per step plus each trial's first.
+    let steps = (before.mean_length * cfg.eval.trials as f64).round() as usize;
+    assert_eq!(frames, steps + cfg.eval.trials);
 
     cfg.online.steps = 0;
     let dir = tempfile::tempdir().unwrap();

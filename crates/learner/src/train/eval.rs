@@ -18,6 +18,23 @@ pub struct EvalOutcome {
     pub mean_progress: f64,
 }
 
+/// What an evaluation shows its observer ([`evaluate_observed`]): every
+/// observation of a trial in order, the reset's first, then how the trial
+/// ended.
+#[derive(Clone, Copy, Debug)]
+pub enum EvalEvent<'a> {
+    Observation {
+        trial: usize,
+        observation: &'a Observation,
+    },
+    End {
+        trial: usize,
+        success: bool,
+        /// The best task progress the trial reached (0 outside the built-in sims).
+        best_progress: f32,
+    },
+}
+
 /// Runs `trials` evaluation episodes without interventions, on the fixed
 /// evaluation seeds.
 pub fn evaluate(
@@ -26,12 +43,28 @@ pub fn evaluate(
     trials: usize,
     base_only: bool,
 ) -> Result<EvalOutcome, LearnerError> {
+    evaluate_observed(agent, env, trials, base_only, &mut |_| {})
+}
+
+/// [`evaluate`], showing `observe` every observation and every trial's end
+/// (`expo-ft eval --failure-gifs` draws the failed trials from them).
+pub fn evaluate_observed(
+    agent: &mut dyn Policy,
+    env: &mut dyn Env,
+    trials: usize,
+    base_only: bool,
+    observe: &mut dyn FnMut(EvalEvent<'_>),
+) -> Result<EvalOutcome, LearnerError> {
     let c = agent.replan();
     let a = env.action_spec().dim();
     let (mut successes, mut steps, mut progress) = (0, 0usize, 0.0f64);
     let mut failed = Vec::new();
-    for i in 0..trials {
-        let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
+    for trial in 0..trials {
+        let mut obs = env.reset(EVAL_SEED_BASE + trial as u64)?;
+        observe(EvalEvent::Observation {
+            trial,
+            observation: &obs,
+        });
         let mut best = 0.0f32;
         'episode: loop {
             let chunk = if base_only {
@@ -43,6 +76,10 @@ pub fn evaluate(
                 let t = env.step(&Action::new(chunk[k * a..(k + 1) * a].to_vec()))?;
                 steps += 1;
                 obs = t.observation;
+                observe(EvalEvent::Observation {
+                    trial,
+                    observation: &obs,
+                });
                 // Task progress where the env is the built-in sim (0 elsewhere).
                 if let Some(task) = env.sim().and_then(expo_sim::scripted) {
                     best = best.max(task.progress());
@@ -50,9 +87,14 @@ pub fn evaluate(
                 if t.terminated || t.truncated {
                     successes += usize::from(t.success);
                     if !t.success {
-                        failed.push((i, best));
+                        failed.push((trial, best));
                     }
                     progress += f64::from(best);
+                    observe(EvalEvent::End {
+                        trial,
+                        success: t.success,
+                        best_progress: best,
+                    });
                     break 'episode;
                 }
             }

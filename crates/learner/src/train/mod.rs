@@ -53,7 +53,7 @@ mod sft;
 pub use curves::{write_curves, write_tensorboard};
 use episodes::OpenEpisode;
 pub use episodes::{SessionStart, LOCAL_ACTOR};
-pub use eval::{evaluate, EvalOutcome};
+pub use eval::{evaluate, evaluate_observed, EvalEvent, EvalOutcome};
 pub use open::{load_policy, lock_run_dir, make_expo_ft, make_sac, quarantine_damaged, MakeAgent};
 
 /// Evaluation trials use fixed seeds, the same for every run, so scores of

@@ -80,13 +80,20 @@ pub fn render_episode(args: &RenderArgs) -> Result<()> {
 const SUCCESS: [u8; 3] = [40, 200, 80];
 const FAILURE: [u8; 3] = [200, 40, 40];
 
+/// Frames of each failed trial in the contact sheet, first to last.
+const SHEET_FRAMES: usize = 7;
+
 /// `expo-ft eval --failure-gifs DIR`: keeps the frames of the trial in
 /// progress and writes each failed trial to `DIR/trial-NNN.gif` (the
 /// evaluation seed's index; both cameras side by side, upscaled 3x, the last
-/// frame's strip red).
+/// frame's strip red), and at the end `DIR/failures.png`, a contact sheet
+/// with one row of evenly spaced frames per failed trial.
 pub struct FailureGifs {
     dir: PathBuf,
     frames: Vec<Image>,
+    /// The same frames at the cameras' own size, for the sheet.
+    small: Vec<Image>,
+    rows: Vec<Vec<Image>>,
     written: Vec<PathBuf>,
     error: Option<anyhow::Error>,
 }
@@ -97,6 +104,8 @@ impl FailureGifs {
         Ok(Self {
             dir: dir.to_path_buf(),
             frames: Vec::new(),
+            small: Vec::new(),
+            rows: Vec::new(),
             written: Vec::new(),
             error: None,
         })
@@ -117,29 +126,82 @@ impl FailureGifs {
             EvalEvent::Observation { observation, .. } => {
                 let policy = source_color(Source::Policy);
                 self.frames.push(compose(observation, 3, policy)?);
+                self.small.push(compose(observation, 1, policy)?);
             }
             EvalEvent::End { trial, success, .. } => {
                 let mut frames = std::mem::take(&mut self.frames);
+                let mut small = std::mem::take(&mut self.small);
                 if !success {
-                    if let Some(last) = frames.last_mut() {
+                    for last in [frames.last_mut(), small.last_mut()].into_iter().flatten() {
                         paint_strip(last, FAILURE);
                     }
                     let path = self.dir.join(format!("trial-{trial:03}.gif"));
                     write_gif(&path, &frames, 10)?;
                     self.written.push(path);
+                    self.rows.push(spread(small, SHEET_FRAMES));
                 }
             }
         }
         Ok(())
     }
 
-    /// The GIFs written, or the first error met.
-    pub fn finish(self) -> Result<Vec<PathBuf>> {
-        match self.error {
-            Some(e) => Err(e),
-            None => Ok(self.written),
+    /// The files written (each failed trial's GIF, then the sheet where any
+    /// trial failed), or the first error met.
+    pub fn finish(mut self) -> Result<Vec<PathBuf>> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        if !self.rows.is_empty() {
+            let path = self.dir.join("failures.png");
+            write_png(&path, &tile(&self.rows)?)?;
+            self.written.push(path);
+        }
+        Ok(self.written)
+    }
+}
+
+/// `k` frames spread evenly over `frames`, the first and the last included
+/// (all of them where there are fewer).
+fn spread(mut frames: Vec<Image>, k: usize) -> Vec<Image> {
+    let n = frames.len();
+    if n <= k || k < 2 {
+        return frames;
+    }
+    let picks: Vec<usize> = (0..k).map(|i| i * (n - 1) / (k - 1)).collect();
+    let mut out = Vec::with_capacity(k);
+    for (i, f) in frames.drain(..).enumerate() {
+        if picks.contains(&i) {
+            out.push(f);
         }
     }
+    out
+}
+
+/// Rows of equal-sized frames on a white sheet, 2 pixels apart.
+fn tile(rows: &[Vec<Image>]) -> Result<Image> {
+    const GAP: u32 = 2;
+    let Some(first) = rows.iter().flatten().next() else {
+        bail!("no frames to tile");
+    };
+    let (fw, fh) = (first.width, first.height);
+    let cols = rows.iter().map(Vec::len).max().unwrap_or(0) as u32;
+    let (w, h) = (cols * (fw + GAP), rows.len() as u32 * (fh + GAP));
+    let mut data = vec![255u8; (w * h * 3) as usize];
+    for (r, row) in rows.iter().enumerate() {
+        for (c, f) in row.iter().enumerate() {
+            if (f.width, f.height) != (fw, fh) {
+                bail!("sheet frames must share one size");
+            }
+            let (x0, y0) = (c as u32 * (fw + GAP), r as u32 * (fh + GAP));
+            for y in 0..fh {
+                let src = (y * fw * 3) as usize;
+                let dst = (((y0 + y) * w + x0) * 3) as usize;
+                data[dst..dst + (fw * 3) as usize]
+                    .copy_from_slice(&f.data[src..src + (fw * 3) as usize]);
+            }
+        }
+    }
+    Ok(Image::new(h, w, data)?)
 }
 
 /// Repaints the status strip under a [`compose`]d frame.
@@ -220,4 +282,73 @@ pub fn write_gif(path: &Path, frames: &[Image], fps: u16) -> Result<()> {
             .with_context(|| format!("write {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(v: u8) -> Image {
+        Image::new(1, 2, vec![v; 6]).unwrap()
+    }
+
+    #[test]
+    fn spread_keeps_the_first_and_the_last_frame_and_spaces_the_rest() {
+        let values = |fs: Vec<Image>| fs.iter().map(|f| f.data[0]).collect::<Vec<u8>>();
+        let ten: Vec<Image> = (0..10).map(frame).collect();
+        assert_eq!(values(spread(ten, 7)), [0, 1, 3, 4, 6, 7, 9]);
+        let three: Vec<Image> = (0..3).map(frame).collect();
+        assert_eq!(values(spread(three, 7)), [0, 1, 2]);
+    }
+
+    #[test]
+    fn tile_places_each_frame_in_its_cell_on_white() {
+        let rows = vec![vec![frame(10), frame(20)], vec![frame(30)]];
+        let sheet = tile(&rows).unwrap();
+        // Cells of 2x1 pixels plus a 2-pixel gap: 8 wide, 6 tall.
+        assert_eq!((sheet.width, sheet.height), (8, 6));
+        assert_eq!(sheet.pixel(0, 0), [10, 10, 10]);
+        assert_eq!(sheet.pixel(0, 1), [10, 10, 10]);
+        assert_eq!(sheet.pixel(0, 2), [255, 255, 255]);
+        assert_eq!(sheet.pixel(0, 4), [20, 20, 20]);
+        assert_eq!(sheet.pixel(3, 0), [30, 30, 30]);
+        assert_eq!(sheet.pixel(3, 4), [255, 255, 255]);
+        assert!(tile(&[vec![frame(1)], vec![Image::new(2, 2, vec![0; 12]).unwrap()]]).is_err());
+    }
+
+    #[test]
+    fn a_failed_trial_gets_a_gif_and_a_row_with_a_red_last_strip() {
+        let dir = tempfile::tempdir().unwrap();
+        let side = Image::new(4, 4, vec![7; 48]).unwrap();
+        let obs = Observation {
+            cameras: [("side".to_string(), side)].into(),
+            proprio: vec![],
+        };
+        let mut gifs = FailureGifs::new(dir.path()).unwrap();
+        for trial in 0..2 {
+            for _ in 0..3 {
+                gifs.observe(EvalEvent::Observation {
+                    trial,
+                    observation: &obs,
+                });
+            }
+            gifs.observe(EvalEvent::End {
+                trial,
+                success: trial == 0,
+                best_progress: 0.5,
+            });
+        }
+        // One row, for trial 1: its three frames, the strip red on the last only.
+        assert_eq!(gifs.rows.len(), 1);
+        let row = &gifs.rows[0];
+        assert_eq!(row.len(), 3);
+        let strip = |f: &Image| f.pixel(f.height - 1, 0);
+        assert_eq!(strip(&row[0]), source_color(Source::Policy));
+        assert_eq!(strip(&row[2]), FAILURE);
+        let written = gifs.finish().unwrap();
+        let names: Vec<_> = written.iter().map(|p| p.file_name().unwrap()).collect();
+        assert_eq!(names, ["trial-001.gif", "failures.png"]);
+        let gif = std::fs::read(dir.path().join("trial-001.gif")).unwrap();
+        assert_eq!(&gif[..6], b"GIF89a");
+    }
 }

@@ -175,7 +175,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Write a GIF of every failed trial into this directory
-    /// (`trial-NNN.gif`: both cameras side by side, the last frame's strip red).
+    /// (`trial-NNN.gif`: both cameras side by side, the last frame's strip
+    /// red) and `failures.png`, seven frames of each in a row.
     #[arg(long)]
     pub failure_gifs: Option<PathBuf>,
 }
@@ -259,10 +260,16 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         );
     }
     if let (Some(paths), Some(dir)) = (gifs, &args.failure_gifs) {
+        let sheet = paths.iter().any(|p| p.ends_with("failures.png"));
         println!(
-            "wrote {} GIF(s) of the failed trials to {}",
-            paths.len(),
-            dir.display()
+            "wrote {} GIF(s) of the failed trials to {}{}",
+            paths.len() - usize::from(sheet),
+            dir.display(),
+            if sheet {
+                " and their frames in failures.png"
+            } else {
+                ""
+            }
         );
     }
     Ok(())

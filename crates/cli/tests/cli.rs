@@ -200,6 +200,7 @@ fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
     let mut drawn: Vec<String> = std::fs::read_dir(&gifs)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|name| name.starts_with("trial-"))
         .collect();
     drawn.sort();
     assert_eq!(drawn, listed, "{text}");
@@ -207,6 +208,17 @@ fn train_then_eval_a_tiny_run_and_resume_a_finished_one() {
     for name in &drawn {
         let bytes = std::fs::read(gifs.join(name)).unwrap();
         assert_eq!(&bytes[..6], b"GIF89a", "{name}");
+    }
+    // The contact sheet: a row of seven frames per failed trial.
+    let sheet = gifs.join("failures.png");
+    assert_eq!(sheet.exists(), successes < 3, "{text}");
+    if successes < 3 {
+        let png = std::fs::read(&sheet).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap()) as usize;
+        let (width, height) = (dim(16), dim(20));
+        assert_eq!(width % 7, 0, "{width}x{height}");
+        assert_eq!(height % (3 - successes), 0, "{width}x{height}");
     }
     let (ok, text) = expo_ft(&["eval", "--checkpoint", tmp.path().to_str().unwrap()]);
     assert!(!ok && text.contains("holds no checkpoint"), "{text}");

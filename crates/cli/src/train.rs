@@ -7,8 +7,7 @@ use clap::Args;
 use expo_algos::expo_ft::Layout;
 use expo_algos::{Agent, Algorithm};
 use expo_core::Env;
-use expo_learner::train::evaluate_observed;
-use expo_learner::train::MakeAgent;
+use expo_learner::train::{evaluate_observed, MakeAgent};
 use expo_learner::{checkpoint, Limits, TrainConfig, Trainer};
 
 #[derive(Args)]

@@ -167,10 +167,32 @@ impl RemoteLink {
     }
 
     /// (Re)connects with exponential backoff, then re-joins the open
-    /// episode and resends what the server does not hold.
+    /// episode and resends what the server does not hold. A connection lost
+    /// again while re-joining (a server restarting twice in quick
+    /// succession) is retried like the first, within `reconnect_for`.
     fn reconnect(&mut self) -> Result<(), ServeError> {
-        self.conn = None;
         let started = Instant::now();
+        loop {
+            self.open_with_backoff(started)?;
+            match self.rejoin() {
+                Ok(()) => return Ok(()),
+                Err(Failure::Refused(m) | Failure::NameInUse(m)) => {
+                    return Err(ServeError::Refused(m))
+                }
+                Err(Failure::Conn(m)) => {
+                    eprintln!(
+                        "actor {}: {m} while re-joining; reconnecting",
+                        self.opts.actor
+                    );
+                }
+            }
+        }
+    }
+
+    /// Opens a new connection with exponential backoff; gives up once
+    /// `reconnect_for` has passed since `started`.
+    fn open_with_backoff(&mut self, started: Instant) -> Result<(), ServeError> {
+        self.conn = None;
         let mut wait = Duration::from_millis(50);
         loop {
             match self.open() {
@@ -180,7 +202,7 @@ impl RemoteLink {
                     if self.current.is_none() {
                         self.next_episode = self.next_episode.max(next_episode.unwrap_or(0));
                     }
-                    break;
+                    return Ok(());
                 }
                 Err(Failure::Refused(m)) => return Err(ServeError::Refused(m)),
                 // The server drops a dead connection within its dead_after;
@@ -204,27 +226,29 @@ impl RemoteLink {
                 }
             }
         }
-        if let Some(cur) = &self.current {
-            let (number, seed) = (cur.number, cur.seed);
-            match self.request_once(&ActorMessage::BeginEpisode {
-                episode: number,
-                seed,
-            }) {
-                Ok(ServerMessage::Begun { durable, .. }) => {
-                    let n = self.acknowledge(durable);
-                    self.already_held += n;
-                }
-                // Stored before the connection dropped: the retried end is
-                // answered the same way.
-                Ok(ServerMessage::EpisodeStored { .. }) => {}
-                Ok(other) => return Err(ServeError::Refused(describe(&other))),
-                Err(Failure::Refused(m) | Failure::NameInUse(m)) => {
-                    return Err(ServeError::Refused(m))
-                }
-                Err(Failure::Conn(m)) => return Err(ServeError::WebSocket(m)),
+    }
+
+    /// On a new connection: re-joins the episode in progress, if any, and
+    /// drops the steps the server already holds.
+    fn rejoin(&mut self) -> Result<(), Failure> {
+        let Some(cur) = &self.current else {
+            return Ok(());
+        };
+        let (number, seed) = (cur.number, cur.seed);
+        match self.request_once(&ActorMessage::BeginEpisode {
+            episode: number,
+            seed,
+        })? {
+            ServerMessage::Begun { durable, .. } => {
+                let n = self.acknowledge(durable);
+                self.already_held += n;
+                Ok(())
             }
+            // Stored before the connection dropped: the retried end is
+            // answered the same way.
+            ServerMessage::EpisodeStored { .. } => Ok(()),
+            other => Err(Failure::Refused(describe(&other))),
         }
-        Ok(())
     }
 
     /// Drops the steps the server now holds; returns how many.

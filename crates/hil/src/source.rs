@@ -32,7 +32,7 @@ impl DeviceFile {
             .map_err(|e| HilError::Io {
                 what: format!(
                     "open {} (is the device plugged in, and readable by this user? \
-                     see the README's udev rule)",
+                     see docs/hil.md for the udev rule)",
                     path.display()
                 ),
                 source: e,

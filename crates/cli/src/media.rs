@@ -145,18 +145,18 @@ impl FailureGifs {
         Ok(())
     }
 
-    /// The files written (each failed trial's GIF, then the sheet where any
-    /// trial failed), or the first error met.
-    pub fn finish(mut self) -> Result<Vec<PathBuf>> {
+    /// Each failed trial's GIF and the sheet (where any trial failed), or
+    /// the first error met.
+    pub fn finish(self) -> Result<(Vec<PathBuf>, Option<PathBuf>)> {
         if let Some(e) = self.error {
             return Err(e);
         }
-        if !self.rows.is_empty() {
-            let path = self.dir.join("failures.png");
-            write_png(&path, &tile(&self.rows)?)?;
-            self.written.push(path);
+        if self.rows.is_empty() {
+            return Ok((self.written, None));
         }
-        Ok(self.written)
+        let sheet = self.dir.join("failures.png");
+        write_png(&sheet, &tile(&self.rows)?)?;
+        Ok((self.written, Some(sheet)))
     }
 }
 
@@ -345,9 +345,10 @@ mod tests {
         let strip = |f: &Image| f.pixel(f.height - 1, 0);
         assert_eq!(strip(&row[0]), source_color(Source::Policy));
         assert_eq!(strip(&row[2]), FAILURE);
-        let written = gifs.finish().unwrap();
+        let (written, sheet) = gifs.finish().unwrap();
         let names: Vec<_> = written.iter().map(|p| p.file_name().unwrap()).collect();
-        assert_eq!(names, ["trial-001.gif", "failures.png"]);
+        assert_eq!(names, ["trial-001.gif"]);
+        assert_eq!(sheet, Some(dir.path().join("failures.png")));
         let gif = std::fs::read(dir.path().join("trial-001.gif")).unwrap();
         assert_eq!(&gif[..6], b"GIF89a");
     }

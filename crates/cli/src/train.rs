@@ -258,13 +258,12 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             list.join(", ")
         );
     }
-    if let (Some(paths), Some(dir)) = (gifs, &args.failure_gifs) {
-        let sheet = paths.iter().any(|p| p.ends_with("failures.png"));
+    if let (Some((paths, sheet)), Some(dir)) = (gifs, &args.failure_gifs) {
         println!(
             "wrote {} GIF(s) of the failed trials to {}{}",
-            paths.len() - usize::from(sheet),
+            paths.len(),
             dir.display(),
-            if sheet {
+            if sheet.is_some() {
                 " and their frames in failures.png"
             } else {
                 ""

@@ -120,6 +120,7 @@ mod tests {
 
     #[test]
     fn the_identity_settings_leave_images_unchanged() {
+        let _rng = crate::torch_rng_lock();
         let x = images();
         let cfg = AugmentConfig {
             crop: 1.0,
@@ -140,6 +141,7 @@ mod tests {
 
     #[test]
     fn brightness_scales_each_image_by_one_factor_within_bounds() {
+        let _rng = crate::torch_rng_lock();
         let x = images();
         let cfg = AugmentConfig {
             crop: 1.0,
@@ -185,6 +187,7 @@ mod tests {
 
     #[test]
     fn the_fused_colour_jitter_is_the_step_by_step_one() {
+        let _rng = crate::torch_rng_lock();
         let x = images();
         let f = |v: [f32; 4]| Tensor::from_slice(&v).view([4, 1, 1]);
         let (bright, contrast, sat) = (
@@ -206,6 +209,7 @@ mod tests {
 
     #[test]
     fn default_augmentation_changes_images_differently_and_keeps_range() {
+        let _rng = crate::torch_rng_lock();
         let x = images();
         let y = augment(&x, &AugmentConfig::default());
         assert_eq!(y.size(), x.size());

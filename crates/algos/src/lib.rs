@@ -36,3 +36,12 @@ pub enum AgentError {
     #[error("non-finite output: {0}")]
     NonFinite(String),
 }
+
+/// Serialises the unit tests that seed or draw from libtorch's one global
+/// generator: run in parallel, one test's `manual_seed` can land between
+/// another's draws and make two "independent" draws equal.
+#[cfg(test)]
+pub(crate) fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

@@ -916,6 +916,7 @@ mod tests {
 
     #[test]
     fn dsrl_executes_the_frozen_bases_decode_of_the_actors_bounded_noise() {
+        let _rng = crate::torch_rng_lock();
         let mut agent = tiny(Algorithm::Dsrl);
         let obs = observation(0.4);
         let decision = agent.act_eval(&obs).unwrap();
@@ -944,6 +945,7 @@ mod tests {
 
     #[test]
     fn hil_serl_acts_with_its_own_actor_and_refuses_imitation_steps() {
+        let _rng = crate::torch_rng_lock();
         let mut agent = tiny(Algorithm::HilSerl);
         assert!(agent.nets.base.is_none(), "no base policy: from scratch");
         assert_eq!(agent.nets.actor.action_dim(), 4, "the executed chunk C*A");
@@ -963,6 +965,7 @@ mod tests {
 
     #[test]
     fn a_hil_serl_round_draws_rlpd_batches_and_trains_critic_actor_and_temperature() {
+        let _rng = crate::torch_rng_lock();
         let mut agent = tiny(Algorithm::HilSerl);
         let before = snapshot(&agent);
         let mut asked = Vec::new();
@@ -985,6 +988,7 @@ mod tests {
 
     #[test]
     fn a_dsrl_round_keeps_the_base_frozen_and_distils_the_noise_critic() {
+        let _rng = crate::torch_rng_lock();
         let mut agent = tiny(Algorithm::Dsrl);
         // The imitation phase trains the base alone.
         let before = snapshot(&agent);
@@ -1017,6 +1021,7 @@ mod tests {
 
     #[test]
     fn hil_serls_actor_climbs_its_critic_on_a_bandit() {
+        let _rng = crate::torch_rng_lock();
         // One-step episodes (done): reward 1 - mean((a - 0.5)^2) for
         // uniform random chunks. The critic learns it; the actor's mode
         // must end near 0.5 in every value (a sign slip in the actor or
@@ -1046,6 +1051,7 @@ mod tests {
 
     #[test]
     fn a_published_copy_acts_as_the_agent_and_follows_its_rounds() {
+        let _rng = crate::torch_rng_lock();
         for method in [Algorithm::HilSerl, Algorithm::Dsrl] {
             let mut agent = tiny(method);
             let mut copy = agent.acting_copy(3).unwrap();
@@ -1072,6 +1078,7 @@ mod tests {
 
     #[test]
     fn dsrl_over_pi05_and_bad_settings_are_refused_by_name() {
+        let _rng = crate::torch_rng_lock();
         let agent = tiny(Algorithm::Dsrl);
         let (cfg, layout) = (agent.cfg.clone(), agent.layout.clone());
         let bad = SacConfig {

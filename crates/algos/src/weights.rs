@@ -163,6 +163,7 @@ mod tests {
 
     #[test]
     fn weights_cross_exactly_and_frozen_ones_stay_behind() {
+        let _rng = crate::torch_rng_lock();
         let (a, b) = (store(1), store(2));
         let frozen: BTreeSet<String> = ["frozen_w".to_string()].into();
         let named = named_trainable(&[("base", &a)], ("base", &frozen));
@@ -180,6 +181,7 @@ mod tests {
 
     #[test]
     fn a_snapshot_of_another_shape_or_set_is_refused_and_changes_nothing() {
+        let _rng = crate::torch_rng_lock();
         let b = store(2);
         let before = b.variables()["w"].copy();
         let none = BTreeSet::new();

@@ -469,6 +469,17 @@ mod tests {
             );
         }
         assert_eq!(stem3.task.image_size, 96);
+        let bf16 = preset_differing_only_in(
+            include_str!("../../../configs/ablations/conv-bf16.toml"),
+            |c, d| {
+                c.agent.critic_encoder.image.conv_bf16 = d.agent.critic_encoder.image.conv_bf16;
+                c.agent.base.encoder.image.conv_bf16 = d.agent.base.encoder.image.conv_bf16;
+            },
+        );
+        assert!(
+            bf16.agent.critic_encoder.image.conv_bf16 && bf16.agent.base.encoder.image.conv_bf16
+        );
+        assert!(!default.agent.critic_encoder.image.conv_bf16);
     }
 
     #[test]

@@ -13,7 +13,7 @@ mod train;
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
 #[derive(Parser)]
@@ -73,11 +73,27 @@ enum Command {
     /// The comparison: tasks x methods x seeds, each cell a resumable run,
     /// then results.md, results.csv and a figure per task.
     Suite(suite::SuiteArgs),
-    /// Redraw a run's curves.png from its metrics.jsonl and evals.jsonl.
+    /// Redraw a run's curves.png from its metrics.jsonl and evals.jsonl,
+    /// or draw several runs' curves in one figure (`--compare`).
     Plot {
         /// The run directory.
+        #[arg(long, required_unless_present = "compare", conflicts_with = "compare")]
+        run: Option<PathBuf>,
+        /// Run directories to draw together: success rate (periodic
+        /// evaluations) and intervention rate against online steps, a line
+        /// per run. Needs `--out`.
+        #[arg(long, num_args = 1.., requires = "out")]
+        compare: Vec<PathBuf>,
+        /// Names of the compared runs' lines, in order (default: the run
+        /// directories' names).
+        #[arg(long, value_delimiter = ',')]
+        labels: Vec<String>,
+        /// The comparison figure (PNG).
         #[arg(long)]
-        run: PathBuf,
+        out: Option<PathBuf>,
+        /// The comparison's title (its panels' titles start with it).
+        #[arg(long, default_value = "runs compared")]
+        title: String,
     },
     /// Write runs' TensorBoard events (<run>/tb/) from their metrics.jsonl
     /// and evals.jsonl (training writes them as it goes; this is for runs
@@ -127,11 +143,21 @@ fn main() -> Result<()> {
         Command::Act(args) => net::act(&args),
         Command::Eval(args) => train::eval(&args),
         Command::Suite(args) => suite::suite(&args),
-        Command::Plot { run } => {
-            expo_learner::write_curves(&run)?;
-            println!("wrote {}", run.join("curves.png").display());
-            Ok(())
-        }
+        Command::Plot {
+            run,
+            compare,
+            labels,
+            out,
+            title,
+        } => match (run, out) {
+            (Some(run), _) => {
+                expo_learner::write_curves(&run)?;
+                println!("wrote {}", run.join("curves.png").display());
+                Ok(())
+            }
+            (None, Some(out)) => plot_compare(&compare, &labels, &title, &out),
+            (None, None) => anyhow::bail!("give --run, or --compare with --out"),
+        },
         Command::Tensorboard { runs } => {
             for run in &runs {
                 let file = expo_learner::write_tensorboard(run)?;
@@ -191,4 +217,35 @@ pub fn load_config(path: Option<&PathBuf>) -> Result<expo_sim::CubePickConfig> {
         Some(p) => expo_sim::CubePickConfig::from_file(p)?,
         None => expo_sim::CubePickConfig::default(),
     })
+}
+
+/// `expo-ft plot --compare`: the runs' curves in one figure.
+fn plot_compare(
+    runs: &[PathBuf],
+    labels: &[String],
+    title: &str,
+    out: &std::path::Path,
+) -> Result<()> {
+    if !labels.is_empty() && labels.len() != runs.len() {
+        anyhow::bail!(
+            "--labels names {} line(s) for {} run(s): give one per run, in order",
+            labels.len(),
+            runs.len()
+        );
+    }
+    let mut curves = Vec::with_capacity(runs.len());
+    for (i, run) in runs.iter().enumerate() {
+        let name = labels.get(i).cloned().unwrap_or_else(|| {
+            run.file_name().map_or_else(
+                || run.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            )
+        });
+        curves.push((name, expo_learner::suite::RunCurves::read(run)?));
+    }
+    let panels = expo_learner::suite::compare_panels(title, &curves);
+    expo_learner::plot::write_png(out, &panels)
+        .with_context(|| format!("write {}", out.display()))?;
+    println!("wrote {} ({} runs)", out.display(), runs.len());
+    Ok(())
 }

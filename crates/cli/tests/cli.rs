@@ -509,3 +509,76 @@ fn a_smoke_suite_trains_and_evaluates_the_rl_baselines() {
     let (ok, text) = expo_ft(&["q-bias", "--run", run.to_str().unwrap()]);
     assert!(!ok && text.contains("algorithm is dsrl"), "{text}");
 }
+
+#[test]
+fn plot_compare_draws_runs_into_one_figure_and_names_bad_arguments() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |name: &str, successes: u32| {
+        let d = tmp.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        let evals: String = (0..3)
+            .map(|i| {
+                format!(
+                    "{{\"online_steps\":{},\"successes\":{},\"trials\":30}}\n",
+                    i * 1000,
+                    successes + i
+                )
+            })
+            .collect();
+        std::fs::write(d.join("evals.jsonl"), evals).unwrap();
+        std::fs::write(
+            d.join("metrics.jsonl"),
+            "{\"online_steps\":100,\"intervention_rate\":0.2,\"length\":100}\n",
+        )
+        .unwrap();
+        d.to_str().unwrap().to_string()
+    };
+    let (a, b) = (run("fp32", 20), run("bf16", 10));
+    let out = tmp.path().join("compare.png");
+    let out_s = out.to_str().unwrap();
+    let (ok, text) = expo_ft(&[
+        "plot",
+        "--compare",
+        &a,
+        &b,
+        "--labels",
+        "float32,bfloat16",
+        "--out",
+        out_s,
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("2 runs"), "{text}");
+    let png = std::fs::read(&out).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // Two panels side by side: IHDR's width is two panels'.
+    let width = u32::from_be_bytes([png[16], png[17], png[18], png[19]]);
+    assert_eq!(width, 2 * expo_learner::plot::PANEL_W);
+
+    let (ok, text) = expo_ft(&[
+        "plot",
+        "--compare",
+        &a,
+        &b,
+        "--labels",
+        "one",
+        "--out",
+        out_s,
+    ]);
+    assert!(
+        !ok && text.contains("--labels names 1 line(s) for 2 run(s)"),
+        "{text}"
+    );
+    let missing = tmp.path().join("nope");
+    let (ok, text) = expo_ft(&[
+        "plot",
+        "--compare",
+        missing.to_str().unwrap(),
+        "--out",
+        out_s,
+    ]);
+    assert!(!ok && text.contains("evals.jsonl"), "{text}");
+    let (ok, text) = expo_ft(&["plot", "--compare", &a]);
+    assert!(!ok && text.contains("--out"), "{text}");
+    let (ok, text) = expo_ft(&["plot"]);
+    assert!(!ok && text.contains("--run"), "{text}");
+}

@@ -456,6 +456,55 @@ fn io(what: String) -> impl FnOnce(std::io::Error) -> LearnerError {
     move |source| LearnerError::Io { what, source }
 }
 
+/// What a run's logs say over its online phase.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunCurves {
+    /// (online steps, successes, trials) of every periodic evaluation.
+    pub evals: Vec<(u64, usize, usize)>,
+    /// (online steps at the episode's end, share of its steps a person
+    /// controlled) of every online episode.
+    pub episodes: Vec<(u64, f64)>,
+    /// Steps a person controlled over the run.
+    pub human_steps: f64,
+}
+
+impl RunCurves {
+    /// From `run`'s `evals.jsonl` and `metrics.jsonl`; a missing or
+    /// unreadable file is an error naming it.
+    pub fn read(run: &Path) -> Result<Self, LearnerError> {
+        let lines = |name: &str| {
+            crate::metrics::read_lines(&run.join(name))
+                .map_err(io(format!("read {}", run.join(name).display())))
+        };
+        let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(0.0);
+        let evals = lines("evals.jsonl")?
+            .iter()
+            .map(|e| {
+                (
+                    num(e, "online_steps") as u64,
+                    num(e, "successes") as usize,
+                    num(e, "trials") as usize,
+                )
+            })
+            .collect();
+        let metrics = lines("metrics.jsonl")?;
+        let episodes = metrics
+            .iter()
+            .map(|m| (num(m, "online_steps") as u64, num(m, "intervention_rate")))
+            .collect();
+        let human_steps = metrics
+            .iter()
+            .map(|m| num(m, "intervention_rate") * num(m, "length"))
+            .sum::<f64>()
+            .round();
+        Ok(Self {
+            evals,
+            episodes,
+            human_steps,
+        })
+    }
+}
+
 /// Reads a finished cell (its run's logs and its final evaluation).
 pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
     let run = cell.run_dir();
@@ -463,31 +512,11 @@ pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
         .map_err(io(format!("read {}", cell.final_path().display())))?;
     let final_eval: FinalEval = serde_json::from_str(&text)
         .map_err(|e| LearnerError::Config(format!("{}: {e}", cell.final_path().display())))?;
-    let lines = |name: &str| {
-        crate::metrics::read_lines(&run.join(name))
-            .map_err(io(format!("read {}", run.join(name).display())))
-    };
-    let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(0.0);
-    let evals = lines("evals.jsonl")?
-        .iter()
-        .map(|e| {
-            (
-                num(e, "online_steps") as u64,
-                num(e, "successes") as usize,
-                num(e, "trials") as usize,
-            )
-        })
-        .collect();
-    let metrics = lines("metrics.jsonl")?;
-    let episodes: Vec<(u64, f64)> = metrics
-        .iter()
-        .map(|m| (num(m, "online_steps") as u64, num(m, "intervention_rate")))
-        .collect();
-    let human_steps = metrics
-        .iter()
-        .map(|m| num(m, "intervention_rate") * num(m, "length"))
-        .sum::<f64>()
-        .round();
+    let RunCurves {
+        evals,
+        episodes,
+        human_steps,
+    } = RunCurves::read(&run)?;
     let cfg = cell.config(None, false)?;
     let control_hz = match (&cfg.insert, &cfg.pool_shot) {
         (Some(i), _) => f64::from(i.control_hz),
@@ -648,39 +677,78 @@ pub fn task_panels(task: &str, results: &[CellResult]) -> Vec<Panel> {
     for r in results.iter().filter(|r| r.task == task) {
         methods.entry(r.method).or_default().push(r);
     }
+    let lines: Vec<Line> = methods
+        .iter()
+        .map(|(method, cells)| {
+            let n = cells.len();
+            Line {
+                name: format!("{method} ({n} seed{})", if n == 1 { "" } else { "s" }),
+                evals: cells.iter().map(|c| c.evals.as_slice()).collect(),
+                episodes: cells.iter().map(|c| c.episodes.as_slice()).collect(),
+            }
+        })
+        .collect();
+    curve_panels(task, &lines)
+}
+
+/// The runs' curves side by side (`expo-ft plot --compare`): the same two
+/// panels as a suite's task figure, a line per run.
+pub fn compare_panels(title: &str, runs: &[(String, RunCurves)]) -> Vec<Panel> {
+    let lines: Vec<Line> = runs
+        .iter()
+        .map(|(name, c)| Line {
+            name: name.clone(),
+            evals: vec![c.evals.as_slice()],
+            episodes: vec![c.episodes.as_slice()],
+        })
+        .collect();
+    curve_panels(title, &lines)
+}
+
+/// One line of a figure: the mean over its seeds' curves.
+struct Line<'a> {
+    name: String,
+    /// Per seed: (online steps, successes, trials).
+    evals: Vec<&'a [(u64, usize, usize)]>,
+    /// Per seed: (online steps, human share) per episode.
+    episodes: Vec<&'a [(u64, f64)]>,
+}
+
+/// Success rate (periodic evaluations) and intervention rate (mean of the
+/// last 10 episodes) against online steps, a line per `lines` entry.
+fn curve_panels(title: &str, lines: &[Line<'_>]) -> Vec<Panel> {
     let (mut success, mut human) = (Vec::new(), Vec::new());
-    for (i, (method, cells)) in methods.iter().enumerate() {
+    for (i, line) in lines.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
-        let n = cells.len();
-        let name = format!("{method} ({n} seed{})", if n == 1 { "" } else { "s" });
-        let evals: Vec<Vec<(f64, f64)>> = cells
+        let evals: Vec<Vec<(f64, f64)>> = line
+            .evals
             .iter()
-            .map(|c| {
-                c.evals
-                    .iter()
+            .map(|e| {
+                e.iter()
                     .map(|&(s, k, n)| (s as f64, k as f64 / n.max(1) as f64))
                     .collect()
             })
             .collect();
-        let mut s = Series::line(&name, color, mean_curve(&evals));
+        let mut s = Series::line(&line.name, color, mean_curve(&evals));
         s.markers = true;
         success.push(s);
-        let rates: Vec<Vec<(f64, f64)>> = cells
+        let rates: Vec<Vec<(f64, f64)>> = line
+            .episodes
             .iter()
-            .map(|c| {
-                (0..c.episodes.len())
+            .map(|eps| {
+                (0..eps.len())
                     .map(|j| {
-                        let lo = j.saturating_sub(9);
-                        let w = &c.episodes[lo..=j];
+                        let w = &eps[j.saturating_sub(9)..=j];
                         let mean = w.iter().map(|e| e.1).sum::<f64>() / w.len() as f64;
-                        (c.episodes[j].0 as f64, mean)
+                        (eps[j].0 as f64, mean)
                     })
                     .collect()
             })
             .collect();
-        human.push(Series::line(&name, color, mean_curve(&rates)));
+        human.push(Series::line(&line.name, color, mean_curve(&rates)));
     }
     let steps = "online steps".to_string();
+    let task = title;
     vec![
         Panel {
             title: format!("{task}: success rate (periodic evaluations, no interventions)"),
@@ -931,5 +999,51 @@ mod tests {
         let curves = vec![vec![(0.0, 0.0), (10.0, 1.0)], vec![(0.0, 0.5), (5.0, 0.7)]];
         let mean = mean_curve(&curves);
         assert_eq!(mean, vec![(0.0, 0.25), (5.0, 0.35), (10.0, 0.85)]);
+    }
+
+    #[test]
+    fn runs_compared_get_a_line_each_read_from_their_logs() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |run: &str, evals: &str, metrics: &str| {
+            let d = dir.path().join(run);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("evals.jsonl"), evals).unwrap();
+            std::fs::write(d.join("metrics.jsonl"), metrics).unwrap();
+            d
+        };
+        let a = write(
+            "a",
+            "{\"online_steps\":0,\"successes\":15,\"trials\":30}\n\
+             {\"online_steps\":1000,\"successes\":30,\"trials\":30}\n",
+            "{\"online_steps\":100,\"intervention_rate\":0.5,\"length\":100}\n\
+             {\"online_steps\":180,\"intervention_rate\":0.0,\"length\":80}\n",
+        );
+        let b = write(
+            "b",
+            "{\"online_steps\":0,\"successes\":3,\"trials\":30}\n",
+            "",
+        );
+        let ca = RunCurves::read(&a).unwrap();
+        assert_eq!(ca.evals, vec![(0, 15, 30), (1000, 30, 30)]);
+        assert_eq!(ca.episodes, vec![(100, 0.5), (180, 0.0)]);
+        assert_eq!(ca.human_steps, 50.0);
+        let cb = RunCurves::read(&b).unwrap();
+        let panels = compare_panels("cube-pick", &[("fp32".into(), ca), ("bf16".into(), cb)]);
+        assert_eq!(panels.len(), 2);
+        let names: Vec<&str> = panels[0].series.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, ["fp32", "bf16"]);
+        assert_eq!(panels[0].series[0].points, vec![(0.0, 0.5), (1000.0, 1.0)]);
+        assert_eq!(panels[0].series[1].points, vec![(0.0, 0.1)]);
+        // The intervention rate is the mean over the last 10 episodes.
+        assert_eq!(
+            panels[1].series[0].points,
+            vec![(100.0, 0.5), (180.0, 0.25)]
+        );
+        assert!(panels[1].series[1].points.is_empty());
+        assert_ne!(panels[0].series[0].color, panels[0].series[1].color);
+        let missing = RunCurves::read(&dir.path().join("c"))
+            .unwrap_err()
+            .to_string();
+        assert!(missing.contains("evals.jsonl"), "{missing}");
     }
 }

@@ -2,7 +2,8 @@
 //! the gripper needs to put its fingers within 15 degrees of a cube face
 //! (`wrap_quarter(cube yaw - gripper yaw)`, in +-45 degrees: near +-45 the
 //! two ways to turn are equally short), the horizontal distance from the
-//! gripper to the cube and the gripper's start height. Evaluation trial `i`
+//! gripper to the cube, the gripper's start height and the cube's position
+//! on the plate (x, y). Evaluation trial `i`
 //! resets with seed 10,000,000 + i.
 //!
 //! `cargo run -p expo-sim --example start_yaw -- SEED...` or `-- FIRST..END`
@@ -26,13 +27,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         render: false,
         ..CubePickConfig::default()
     })?;
-    println!("seed turn_deg dist_cm height_cm");
+    println!("seed turn_deg dist_cm height_cm cube_x_cm cube_y_cm");
     for seed in seeds {
         env.reset(seed)?;
         let s = env.state();
         let turn = wrap_quarter(s.cube_yaw() - s.yaw).to_degrees();
         let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y) * 100.0;
-        println!("{seed} {turn:.1} {dist:.1} {:.1}", s.tcp.z * 100.0);
+        println!(
+            "{seed} {turn:.1} {dist:.1} {:.1} {:.1} {:.1}",
+            s.tcp.z * 100.0,
+            s.cube_pos.x * 100.0,
+            s.cube_pos.y * 100.0
+        );
     }
     Ok(())
 }

@@ -536,16 +536,19 @@ fn plot_compare_draws_runs_into_one_figure_and_names_bad_arguments() {
     let (a, b) = (run("fp32", 20), run("bf16", 10));
     let out = tmp.path().join("compare.png");
     let out_s = out.to_str().unwrap();
-    let (ok, text) = expo_ft(&[
-        "plot",
-        "--compare",
-        &a,
-        &b,
-        "--labels",
-        "float32,bfloat16",
-        "--out",
-        out_s,
-    ]);
+    let compare = |labels: &str| {
+        expo_ft(&[
+            "plot",
+            "--compare",
+            &a,
+            &b,
+            "--labels",
+            labels,
+            "--out",
+            out_s,
+        ])
+    };
+    let (ok, text) = compare("float32,bfloat16");
     assert!(ok, "{text}");
     assert!(text.contains("2 runs"), "{text}");
     let png = std::fs::read(&out).unwrap();
@@ -554,16 +557,7 @@ fn plot_compare_draws_runs_into_one_figure_and_names_bad_arguments() {
     let width = u32::from_be_bytes([png[16], png[17], png[18], png[19]]);
     assert_eq!(width, 2 * expo_learner::plot::PANEL_W);
 
-    let (ok, text) = expo_ft(&[
-        "plot",
-        "--compare",
-        &a,
-        &b,
-        "--labels",
-        "one",
-        "--out",
-        out_s,
-    ]);
+    let (ok, text) = compare("one");
     assert!(
         !ok && text.contains("--labels names 1 line(s) for 2 run(s)"),
         "{text}"

@@ -410,12 +410,8 @@ pub struct CellResult {
     pub task: String,
     pub method: Method,
     pub seed: u64,
-    /// (online steps, successes, trials) of every periodic evaluation.
-    pub evals: Vec<(u64, usize, usize)>,
-    /// (online steps at the episode's end, share of its steps a person
-    /// controlled) of every online episode.
-    pub episodes: Vec<(u64, f64)>,
-    pub human_steps: f64,
+    /// Its run's evaluations, episodes and human steps.
+    pub curves: RunCurves,
     pub online_steps: u64,
     pub control_hz: f64,
     pub final_eval: FinalEval,
@@ -425,19 +421,20 @@ pub struct CellResult {
 impl CellResult {
     /// The SFT policy's score (the first evaluation).
     pub fn sft(&self) -> Option<(usize, usize)> {
-        self.evals.first().map(|&(_, k, n)| (k, n))
+        self.curves.evals.first().map(|&(_, k, n)| (k, n))
     }
 
     /// The last periodic evaluation.
     pub fn last(&self) -> Option<(usize, usize)> {
-        self.evals.last().map(|&(_, k, n)| (k, n))
+        self.curves.evals.last().map(|&(_, k, n)| (k, n))
     }
 
     /// The best periodic score and the online steps of its first
     /// occurrence.
     pub fn best(&self) -> Option<(usize, usize, u64)> {
-        let best = self.evals.iter().map(|e| e.1).max()?;
-        self.evals
+        let best = self.curves.evals.iter().map(|e| e.1).max()?;
+        self.curves
+            .evals
             .iter()
             .find(|e| e.1 == best)
             .map(|&(steps, k, n)| (k, n, steps))
@@ -447,7 +444,7 @@ impl CellResult {
         if self.online_steps == 0 {
             0.0
         } else {
-            self.human_steps / self.online_steps as f64
+            self.curves.human_steps / self.online_steps as f64
         }
     }
 }
@@ -512,11 +509,7 @@ pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
         .map_err(io(format!("read {}", cell.final_path().display())))?;
     let final_eval: FinalEval = serde_json::from_str(&text)
         .map_err(|e| LearnerError::Config(format!("{}: {e}", cell.final_path().display())))?;
-    let RunCurves {
-        evals,
-        episodes,
-        human_steps,
-    } = RunCurves::read(&run)?;
+    let curves = RunCurves::read(&run)?;
     let cfg = cell.config(None, false)?;
     let control_hz = match (&cfg.insert, &cfg.pool_shot) {
         (Some(i), _) => f64::from(i.control_hz),
@@ -527,9 +520,7 @@ pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
         task: cell.task.clone(),
         method: cell.method,
         seed: cell.seed,
-        evals,
-        episodes,
-        human_steps,
+        curves,
         online_steps: final_eval.online_steps,
         control_hz,
         wall_s: final_eval.wall_s,
@@ -683,8 +674,7 @@ pub fn task_panels(task: &str, results: &[CellResult]) -> Vec<Panel> {
             let n = cells.len();
             Line {
                 name: format!("{method} ({n} seed{})", if n == 1 { "" } else { "s" }),
-                evals: cells.iter().map(|c| c.evals.as_slice()).collect(),
-                episodes: cells.iter().map(|c| c.episodes.as_slice()).collect(),
+                seeds: cells.iter().map(|c| &c.curves).collect(),
             }
         })
         .collect();
@@ -698,8 +688,7 @@ pub fn compare_panels(title: &str, runs: &[(String, RunCurves)]) -> Vec<Panel> {
         .iter()
         .map(|(name, c)| Line {
             name: name.clone(),
-            evals: vec![c.evals.as_slice()],
-            episodes: vec![c.episodes.as_slice()],
+            seeds: vec![c],
         })
         .collect();
     curve_panels(title, &lines)
@@ -708,10 +697,7 @@ pub fn compare_panels(title: &str, runs: &[(String, RunCurves)]) -> Vec<Panel> {
 /// One line of a figure: the mean over its seeds' curves.
 struct Line<'a> {
     name: String,
-    /// Per seed: (online steps, successes, trials).
-    evals: Vec<&'a [(u64, usize, usize)]>,
-    /// Per seed: (online steps, human share) per episode.
-    episodes: Vec<&'a [(u64, f64)]>,
+    seeds: Vec<&'a RunCurves>,
 }
 
 /// Success rate (periodic evaluations) and intervention rate (mean of the
@@ -721,10 +707,11 @@ fn curve_panels(title: &str, lines: &[Line<'_>]) -> Vec<Panel> {
     for (i, line) in lines.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
         let evals: Vec<Vec<(f64, f64)>> = line
-            .evals
+            .seeds
             .iter()
-            .map(|e| {
-                e.iter()
+            .map(|c| {
+                c.evals
+                    .iter()
                     .map(|&(s, k, n)| (s as f64, k as f64 / n.max(1) as f64))
                     .collect()
             })
@@ -733,9 +720,10 @@ fn curve_panels(title: &str, lines: &[Line<'_>]) -> Vec<Panel> {
         s.markers = true;
         success.push(s);
         let rates: Vec<Vec<(f64, f64)>> = line
-            .episodes
+            .seeds
             .iter()
-            .map(|eps| {
+            .map(|c| {
+                let eps = &c.episodes;
                 (0..eps.len())
                     .map(|j| {
                         let w = &eps[j.saturating_sub(9)..=j];
@@ -748,17 +736,16 @@ fn curve_panels(title: &str, lines: &[Line<'_>]) -> Vec<Panel> {
         human.push(Series::line(&line.name, color, mean_curve(&rates)));
     }
     let steps = "online steps".to_string();
-    let task = title;
     vec![
         Panel {
-            title: format!("{task}: success rate (periodic evaluations, no interventions)"),
+            title: format!("{title}: success rate (periodic evaluations, no interventions)"),
             x_label: steps.clone(),
             y_label: "success rate".into(),
             y_range: Some((0.0, 1.0)),
             series: success,
         },
         Panel {
-            title: format!("{task}: intervention rate (last 10 episodes)"),
+            title: format!("{title}: intervention rate (last 10 episodes)"),
             x_label: steps,
             y_label: "share of steps a person acted".into(),
             y_range: Some((0.0, 1.0)),
@@ -947,9 +934,11 @@ mod tests {
             task: "insert".into(),
             method,
             seed,
-            evals,
-            episodes: vec![(10, 1.0), (20, 0.0), (30, 0.5)],
-            human_steps: 15.0,
+            curves: RunCurves {
+                evals,
+                episodes: vec![(10, 1.0), (20, 0.0), (30, 0.5)],
+                human_steps: 15.0,
+            },
             online_steps: 300,
             control_hz: 10.0,
             final_eval: FinalEval {

@@ -169,7 +169,8 @@ impl RemoteLink {
     /// (Re)connects with exponential backoff, then re-joins the open
     /// episode and resends what the server does not hold. A connection lost
     /// again while re-joining (a server restarting twice in quick
-    /// succession) is retried like the first, within `reconnect_for`.
+    /// succession) is retried like the first; both give up once
+    /// `reconnect_for` has passed.
     fn reconnect(&mut self) -> Result<(), ServeError> {
         let started = Instant::now();
         loop {
@@ -178,6 +179,15 @@ impl RemoteLink {
                 Ok(()) => return Ok(()),
                 Err(Failure::Refused(m) | Failure::NameInUse(m)) => {
                     return Err(ServeError::Refused(m))
+                }
+                Err(Failure::Conn(m)) if started.elapsed() >= self.opts.reconnect_for => {
+                    return Err(ServeError::Timeout {
+                        what: format!(
+                            "re-joining the open episode at {} (last error: {m})",
+                            self.opts.url
+                        ),
+                        seconds: started.elapsed().as_secs_f64(),
+                    })
                 }
                 Err(Failure::Conn(m)) => {
                     eprintln!(

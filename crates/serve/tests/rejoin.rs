@@ -198,3 +198,29 @@ fn a_connection_lost_while_re_joining_is_retried_and_only_unheld_steps_are_resen
         ]
     );
 }
+
+#[test]
+fn a_server_that_always_drops_the_re_join_is_given_up_on_after_reconnect_for() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let mut scripts = vec![Script::BeginThenDropSteps];
+    scripts.extend(std::iter::repeat_n(Script::DropRejoin, 10_000));
+    let (tx, _rx) = mpsc::channel();
+    // Never joined: it waits for connections that stop coming.
+    thread::spawn(move || serve(listener, scripts, tx));
+
+    let (done, outcome) = mpsc::channel();
+    thread::spawn(move || {
+        let mut opts = ActorOptions::new(&format!("ws://{addr}"), "a0", "fp", 4);
+        opts.reconnect_for = Duration::from_millis(500);
+        let mut link = RemoteLink::connect(opts, 0).expect("the first connection");
+        link.begin_episode(&|n| n).expect("episode begun");
+        link.record(step(0)).unwrap();
+        let _ = done.send(link.flush_steps().map_err(|e| e.to_string()));
+    });
+    let err = outcome
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the link gives up instead of retrying forever")
+        .expect_err("no re-join ever succeeds");
+    assert!(err.contains("re-joining"), "{err}");
+}

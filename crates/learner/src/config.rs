@@ -480,6 +480,11 @@ mod tests {
             bf16.agent.critic_encoder.image.conv_bf16 && bf16.agent.base.encoder.image.conv_bf16
         );
         assert!(!default.agent.critic_encoder.image.conv_bf16);
+        let n_step = preset_differing_only_in(
+            include_str!("../../../configs/ablations/n-step-3.toml"),
+            |c, d| c.agent.n_step = d.agent.n_step,
+        );
+        assert_eq!((n_step.agent.n_step, default.agent.n_step), (3, 1));
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! How a cube-pick policy's failures go: for each evaluation trial, the
 //! start (gripper to cube distance and height), how far the cube was pushed
 //! before any grasp, the closest the fingertips came, where the gripper ended,
-//! and the values the critic gave the chosen chunks.
+//! the values the critic gave the chosen chunks, and the ticks spent off
+//! course (low beside the cube: `ScriptedTask::off_course`).
 //! `cargo run -p expo-learner --example cube_diagnose -- runs/x/checkpoint 100`
 //! (`TRACE=i`: every tick of trial i, the policy's action beside the
 //! expert's.)
@@ -27,7 +28,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a = env.action_spec().dim();
     let trace: Option<u64> = std::env::var("TRACE").ok().and_then(|t| t.parse().ok());
     println!(
-        "trial ok  start_d start_z | pushed  min_d  end_d  end_z  end_open | q_first q_last edited%"
+        "trial ok  start_d start_z | pushed  min_d  end_d  end_z  end_open | q_first q_last edited% | off-course ticks"
     );
     let mut failed = 0;
     for i in 0..trials {
@@ -38,6 +39,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (start_d, start_z) = (dist(&s0), s0.tcp.z);
         let mut min_d = f32::MAX;
         let mut pushed = 0.0f32;
+        let mut off_course = 0;
+        let mut low_far = [0usize; 3];
         let (mut qs, mut edited, mut decisions) = (Vec::new(), 0, 0);
         let ok = 'ep: loop {
             let d = policy.act_eval(&obs)?;
@@ -66,6 +69,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         e.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" "),
                     );
                 }
+                off_course += usize::from(env.off_course());
+                {
+                    let s = env.state();
+                    for (k, thr) in [0.02f32, 0.03, 0.04].iter().enumerate() {
+                        if s.tcp.z < 0.05 && !s.grasped && dist(s) > *thr {
+                            low_far[k] += 1;
+                        }
+                    }
+                }
                 let t = env.step(&Action::new(act.to_vec()))?;
                 obs = t.observation;
                 let s = env.state();
@@ -84,7 +96,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             failed += 1;
         }
         println!(
-            "{i:5} {}  {start_d:.3}   {start_z:.3}  | {pushed:.3}  {min_d:.3}  {:.3}  {:.3}  {:.3}    | {:.3}  {:.3}  {:.0}",
+            "{i:5} {}  {start_d:.3}   {start_z:.3}  | {pushed:.3}  {min_d:.3}  {:.3}  {:.3}  {:.3}    | {:.3}  {:.3}  {:.0} | {off_course} {low_far:?}",
             if ok { "yes" } else { "NO " },
             dist(s),
             s.tcp.z,

@@ -381,6 +381,7 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use expo_algos::expo_ft::BaseData;
 
     #[test]
     fn the_shipped_preset_is_the_default() {
@@ -485,6 +486,25 @@ mod tests {
             |c, d| c.agent.n_step = d.agent.n_step,
         );
         assert_eq!((n_step.agent.n_step, default.agent.n_step), (3, 1));
+        let base_data = preset_differing_only_in(
+            include_str!("../../../configs/ablations/base-demos-and-human.toml"),
+            |c, d| c.agent.base_data = d.agent.base_data,
+        );
+        assert_eq!(base_data.agent.base_data, BaseData::DemosAndHuman);
+        assert_eq!(default.agent.base_data, BaseData::Successful);
+        let off_course = preset_differing_only_in(
+            include_str!("../../../configs/ablations/human-off-course.toml"),
+            |c, d| {
+                c.human.watch = d.human.watch;
+                c.human.trigger = d.human.trigger;
+            },
+        );
+        assert_eq!(off_course.human.watch, expo_sim::Watch::Always);
+        assert_eq!(
+            off_course.human.trigger,
+            expo_sim::Trigger::StallOrOffCourse
+        );
+        assert_eq!(default.human.trigger, expo_sim::Trigger::Stall);
     }
 
     #[test]

@@ -429,6 +429,12 @@ impl ScriptedTask for CubePick {
         progress(&self.state, &self.cfg)
     }
 
+    /// Low beside the cube, where the fingers shove it (how most failures
+    /// of a trained policy start, docs/results.md).
+    fn off_course(&self) -> bool {
+        CubePickExpert::off_course(&self.state)
+    }
+
     fn progress_max(&self) -> f32 {
         4.0
     }

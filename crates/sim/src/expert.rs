@@ -14,6 +14,10 @@ const HOVER_Z: f32 = 0.085;
 const GRASP_Z: f32 = 0.008;
 /// Below this fingertip height, moving sideways risks hitting the cube.
 const CLEAR_Z: f32 = 0.05;
+/// Below `CLEAR_Z`, further than this beside the cube (horizontally) is off
+/// course: a trained policy that spends a few ticks there has usually shoved
+/// the cube (docs/results.md).
+pub const OFF_COURSE_DIST: f32 = 0.02;
 /// Proportional gains, 1/s.
 const GAIN_POS: f32 = 5.0;
 const GAIN_YAW: f32 = 5.0;
@@ -32,6 +36,14 @@ pub enum Phase {
 pub struct CubePickExpert;
 
 impl CubePickExpert {
+    /// The gripper is below the height where moving sideways risks hitting
+    /// the cube and more than [`OFF_COURSE_DIST`] beside it (so not about to
+    /// close on it): a low approach, which shoves the cube away.
+    pub fn off_course(s: &CubePickState) -> bool {
+        let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
+        !s.grasped && s.tcp.z < CLEAR_Z && dist > OFF_COURSE_DIST
+    }
+
     /// The noise-free decision: the phase and the action.
     pub fn plan(s: &CubePickState, cfg: &CubePickConfig) -> (Phase, [f32; 5]) {
         let speed = |err: f32| (err * GAIN_POS / cfg.max_speed).clamp(-1.0, 1.0);

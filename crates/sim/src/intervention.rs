@@ -13,6 +13,12 @@
 //! - `fading`, the earlier behaviour, for comparison: the watch
 //!   probability fades linearly to zero over `fade_steps` online steps.
 //!
+//! What makes it take over is `trigger`: progress stalling (the default), or
+//! also the robot going off course (`stall-or-off-course`: for cube pick, the
+//! gripper low beside the cube, where it shoves the cube away, which is how
+//! most of a trained policy's failures start; docs/results.md), the moment
+//! it happens rather than `patience` ticks later.
+//!
 //! Either way it hands back where `hand_back` says: on track above the cube
 //! (the default: the policy does the grasp itself) or once the grasp is
 //! secure (holding the cube, lifted `hand_back_lift` of the lift height).
@@ -52,6 +58,18 @@ pub enum Watch {
     Always,
 }
 
+/// What makes a watching human take over.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trigger {
+    /// Progress stalls for `patience` ticks.
+    #[default]
+    Stall,
+    /// Progress stalls, or the robot is off course (the task's
+    /// [`ScriptedTask::off_course`]) for `off_course_ticks` ticks in a row.
+    StallOrOffCourse,
+}
+
 /// How the simulated human decides when to watch and when to hand back.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -73,8 +91,13 @@ pub struct HumanConfig {
     pub mode: HumanMode,
     /// `adaptive`: which episodes the human watches.
     pub watch: Watch,
+    /// What makes the human take over (both modes).
+    pub trigger: Trigger,
     /// Ticks without progress after which the human takes over.
     pub patience: u32,
+    /// With `trigger = "stall-or-off-course"`: ticks in a row off course
+    /// after which the human takes over.
+    pub off_course_ticks: u32,
     /// A takeover lasts at least this many ticks.
     pub min_takeover: u32,
     /// Takeovers allowed per episode.
@@ -106,7 +129,9 @@ impl Default for HumanConfig {
             enabled: true,
             mode: HumanMode::Adaptive,
             watch: Watch::RecentFailures,
+            trigger: Trigger::Stall,
             patience: 15,
+            off_course_ticks: 3,
             min_takeover: 6,
             max_takeovers: 2,
             initial_budget: 1.0,
@@ -145,6 +170,9 @@ impl HumanConfig {
         }
         if self.patience == 0 {
             return bad("human.patience must be >= 1 tick".into());
+        }
+        if self.off_course_ticks == 0 {
+            return bad("human.off_course_ticks must be >= 1 tick".into());
         }
         if self.window == 0 {
             return bad("human.window must be >= 1 episode".into());
@@ -197,6 +225,7 @@ pub struct SimulatedHuman {
     takeovers: u32,
     best: f32,
     stale: u32,
+    off_course: u32,
 }
 
 impl SimulatedHuman {
@@ -212,6 +241,7 @@ impl SimulatedHuman {
             takeovers: 0,
             best: f32::NEG_INFINITY,
             stale: 0,
+            off_course: 0,
         })
     }
 
@@ -228,6 +258,7 @@ impl SimulatedHuman {
         self.takeovers = 0;
         self.best = f32::NEG_INFINITY;
         self.stale = 0;
+        self.off_course = 0;
     }
 
     pub fn watching(&self) -> bool {
@@ -251,6 +282,13 @@ impl SimulatedHuman {
         } else {
             self.stale += 1;
         }
+        if self.cfg.trigger == Trigger::StallOrOffCourse && task.off_course() {
+            self.off_course += 1;
+        } else {
+            self.off_course = 0;
+        }
+        let stalled = self.stale >= self.cfg.patience;
+        let off_course = self.off_course >= self.cfg.off_course_ticks;
         if self.engaged {
             if self.engaged_ticks >= self.cfg.min_takeover && self.can_hand_back(task) {
                 self.engaged = false;
@@ -258,7 +296,7 @@ impl SimulatedHuman {
                 self.best = p;
                 return None;
             }
-        } else if self.stale >= self.cfg.patience && self.takeovers < self.cfg.max_takeovers {
+        } else if (stalled || off_course) && self.takeovers < self.cfg.max_takeovers {
             self.engaged = true;
             self.engaged_ticks = 0;
             self.takeovers += 1;
@@ -293,7 +331,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-    use crate::cube_pick::{progress, CubePick};
+    use crate::cube_pick::{progress, CubePick, CubePickState};
     use crate::CubePickConfig;
 
     fn cfg() -> CubePickConfig {
@@ -489,6 +527,84 @@ mod tests {
         for _ in 0..40 {
             assert!(human.tick(&env).is_none());
             env.step(&Action::zeros(5)).unwrap();
+        }
+    }
+
+    /// A watched episode of a policy that plunges straight down wherever it
+    /// is (open gripper): the tick of the first takeover, with the gripper's
+    /// height and how far the cube had moved by then.
+    fn first_takeover_over_a_plunging_policy(trigger: Trigger) -> (usize, f32, f32) {
+        let mut env = CubePick::new(cfg()).unwrap();
+        env.reset(2).unwrap();
+        let start = env.state().cube_pos;
+        let far = (start.x - env.state().tcp.x).hypot(start.y - env.state().tcp.y);
+        assert!(far > 0.05, "seed 2 starts {far} m from the cube");
+        let hc = HumanConfig {
+            trigger,
+            ..HumanConfig::default()
+        };
+        let mut human = SimulatedHuman::new(hc, 1).unwrap();
+        human.begin_episode(&HumanContext::default(), &mut ChaCha8Rng::seed_from_u64(0));
+        assert!(human.watching());
+        let plunge = Action::new(vec![0.0, 0.0, -1.0, 0.0, 1.0]);
+        for t in 0..100 {
+            if human.tick(&env).is_some() {
+                let s = env.state();
+                return (t, s.tcp.z, (s.cube_pos - start).length());
+            }
+            env.step(&plunge).unwrap();
+        }
+        panic!("no takeover in 100 ticks")
+    }
+
+    #[test]
+    fn the_off_course_trigger_takes_over_a_low_approach_at_once_the_stall_trigger_later() {
+        let patience = HumanConfig::default().patience as usize;
+        let (stall_tick, _, _) = first_takeover_over_a_plunging_policy(Trigger::Stall);
+        assert_eq!(stall_tick, patience);
+        let (tick, z, moved) = first_takeover_over_a_plunging_policy(Trigger::StallOrOffCourse);
+        // It steps in `off_course_ticks` ticks after the fingertips drop below
+        // the clearance height (5 cm) beside the cube, before the stall
+        // trigger, the cube untouched (it only settles on the table, by well
+        // under a millimetre).
+        assert!(
+            tick < stall_tick,
+            "off course at {tick}, stalled at {stall_tick}"
+        );
+        let ticks = HumanConfig::default().off_course_ticks as f32;
+        let fall = ticks * cfg().max_speed / cfg().control_hz as f32;
+        assert!(
+            (0.05 - fall..0.05 - fall + 0.016).contains(&z),
+            "taken over at {z} m"
+        );
+        assert!(moved < 1e-3, "the cube moved {moved} m");
+    }
+
+    #[test]
+    fn off_course_is_low_and_beside_the_cube() {
+        let mut env = CubePick::new(cfg()).unwrap();
+        env.reset(2).unwrap();
+        let base = *env.state();
+        let cube = base.cube_pos;
+        let at = |dx: f32, z: f32, yaw: f32| CubePickState {
+            tcp: rapier3d::glamx::Vec3::new(cube.x + dx, cube.y, z),
+            yaw,
+            ..base
+        };
+        for (state, want, what) in [
+            (at(0.08, 0.15, 0.0), false, "high and 8 cm beside it"),
+            (at(0.08, 0.03, 0.0), true, "low and 8 cm beside it"),
+            (at(0.03, 0.03, 0.0), true, "low and 3 cm beside it"),
+            (at(0.015, 0.03, 0.0), false, "low, 1.5 cm off its centre"),
+            (at(0.0, 0.03, 0.3), false, "low over it, turned wrong"),
+            (
+                at(0.03, 0.06, 0.0),
+                false,
+                "3 cm beside it, above the clearance",
+            ),
+        ] {
+            env.set_state(state);
+            assert_eq!(env.off_course(), want, "{what}");
         }
     }
 }

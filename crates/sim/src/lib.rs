@@ -16,7 +16,9 @@ pub use config::{ConfigError, CubePickConfig, SideCamera};
 pub use cube_pick::{is_success, CubePick, CubePickState, SuccessInputs};
 pub use expert::{CubePickExpert, Phase};
 pub use insert::{Insert, InsertConfig, InsertState};
-pub use intervention::{HandBack, HumanConfig, HumanContext, HumanMode, SimulatedHuman, Watch};
+pub use intervention::{
+    HandBack, HumanConfig, HumanContext, HumanMode, SimulatedHuman, Trigger, Watch,
+};
 pub use pool_shot::{pool_success, PoolShot, PoolShotConfig, PoolState};
 pub use task::{expert_episode, scripted, ExpertPlan, ScriptedExpert, ScriptedTask};
 

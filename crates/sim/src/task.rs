@@ -34,6 +34,13 @@ pub trait ScriptedTask: Env {
     /// The task's hard part is done and `share` (in [0, 1]) of its last
     /// stage is too: where the `lifted` human hands back.
     fn secured(&self, share: f32) -> bool;
+    /// The robot is somewhere it spoils the attempt (for cube pick: low beside
+    /// the cube, where it shoves it): where a human watching with
+    /// `trigger = "stall-or-off-course"` steps in at once. No such place by
+    /// default.
+    fn off_course(&self) -> bool {
+        false
+    }
 }
 
 /// The built-in task behind an env's [`Env::sim`], if it is one.

@@ -16,8 +16,9 @@
 //! What makes it take over is `trigger`: progress stalling (the default), or
 //! also the robot going off course (`stall-or-off-course`: for cube pick, the
 //! gripper low beside the cube, where it shoves the cube away, which is how
-//! most of a trained policy's failures start; docs/results.md), the moment
-//! it happens rather than `patience` ticks later.
+//! most of a trained policy's failures start; docs/results.md), within
+//! `off_course_ticks` (3) ticks of it rather than `patience` (15) ticks of
+//! no progress.
 //!
 //! Either way it hands back where `hand_back` says: on track above the cube
 //! (the default: the policy does the grasp itself) or once the grasp is

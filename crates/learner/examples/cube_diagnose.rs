@@ -34,13 +34,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i)?;
         let s0 = *env.state();
-        let dist =
-            |s: &expo_sim::CubePickState| (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
-        let (start_d, start_z) = (dist(&s0), s0.tcp.z);
+        let (start_d, start_z) = (s0.cube_distance(), s0.tcp.z);
         let mut min_d = f32::MAX;
         let mut pushed = 0.0f32;
         let mut off_course = 0;
-        let mut low_far = [0usize; 3];
         let (mut qs, mut edited, mut decisions) = (Vec::new(), 0, 0);
         let ok = 'ep: loop {
             let d = policy.act_eval(&obs)?;
@@ -62,7 +59,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         s.opening,
                         s.cube_pos.x,
                         s.cube_pos.y,
-                        dist(s),
+                        s.cube_distance(),
                         d.q,
                         if d.edited { " edited" } else { "" },
                         act.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" "),
@@ -70,18 +67,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     );
                 }
                 off_course += usize::from(env.off_course());
-                {
-                    let s = env.state();
-                    for (k, thr) in [0.02f32, 0.03, 0.04].iter().enumerate() {
-                        if s.tcp.z < 0.05 && !s.grasped && dist(s) > *thr {
-                            low_far[k] += 1;
-                        }
-                    }
-                }
                 let t = env.step(&Action::new(act.to_vec()))?;
                 obs = t.observation;
                 let s = env.state();
-                min_d = min_d.min(dist(s));
+                min_d = min_d.min(s.cube_distance());
                 if !s.grasped {
                     let moved = (s.cube_pos.x - s0.cube_pos.x).hypot(s.cube_pos.y - s0.cube_pos.y);
                     pushed = pushed.max(moved);
@@ -96,9 +85,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             failed += 1;
         }
         println!(
-            "{i:5} {}  {start_d:.3}   {start_z:.3}  | {pushed:.3}  {min_d:.3}  {:.3}  {:.3}  {:.3}    | {:.3}  {:.3}  {:.0} | {off_course} {low_far:?}",
+            "{i:5} {}  {start_d:.3}   {start_z:.3}  | {pushed:.3}  {min_d:.3}  {:.3}  {:.3}  {:.3}    | {:.3}  {:.3}  {:.0} | {off_course}",
             if ok { "yes" } else { "NO " },
-            dist(s),
+            s.cube_distance(),
             s.tcp.z,
             s.opening,
             qs.first().copied().unwrap_or(f32::NAN),

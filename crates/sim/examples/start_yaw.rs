@@ -32,7 +32,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         env.reset(seed)?;
         let s = env.state();
         let turn = wrap_quarter(s.cube_yaw() - s.yaw).to_degrees();
-        let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y) * 100.0;
+        let dist = s.cube_distance() * 100.0;
         println!(
             "{seed} {turn:.1} {dist:.1} {:.1} {:.1} {:.1}",
             s.tcp.z * 100.0,

@@ -104,6 +104,11 @@ impl CubePickState {
             && l.z < FINGER_LEN
     }
 
+    /// Horizontal distance from the tool centre point to the cube's centre.
+    pub fn cube_distance(&self) -> f32 {
+        (self.cube_pos.x - self.tcp.x).hypot(self.cube_pos.y - self.tcp.y)
+    }
+
     /// Yaw of the cube's x axis, in (-pi, pi].
     pub fn cube_yaw(&self) -> f32 {
         let ax = self.cube_rot * Vec3::X;
@@ -452,7 +457,7 @@ pub fn progress(s: &CubePickState, cfg: &CubePickConfig) -> f32 {
     if s.grasped {
         return 3.0 + (s.tcp.z / cfg.lift_height).clamp(0.0, 1.0);
     }
-    let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
+    let dist = s.cube_distance();
     let mut p = 1.0 - (dist / 0.2).clamp(0.0, 1.0);
     if dist < 0.012 {
         p += 1.0 - ((s.tcp.z - 0.008) / 0.08).clamp(0.0, 1.0);

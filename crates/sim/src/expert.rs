@@ -40,8 +40,7 @@ impl CubePickExpert {
     /// the cube and more than [`OFF_COURSE_DIST`] beside it (so not about to
     /// close on it): a low approach, which shoves the cube away.
     pub fn off_course(s: &CubePickState) -> bool {
-        let dist = (s.cube_pos.x - s.tcp.x).hypot(s.cube_pos.y - s.tcp.y);
-        !s.grasped && s.tcp.z < CLEAR_Z && dist > OFF_COURSE_DIST
+        !s.grasped && s.tcp.z < CLEAR_Z && s.cube_distance() > OFF_COURSE_DIST
     }
 
     /// The noise-free decision: the phase and the action.
@@ -62,7 +61,7 @@ impl CubePickExpert {
         let yaw_cmd = ((target_yaw - s.yaw) * GAIN_YAW / cfg.max_yaw_rate).clamp(-1.0, 1.0);
         let dx = s.cube_pos.x - s.tcp.x;
         let dy = s.cube_pos.y - s.tcp.y;
-        let dist = dx.hypot(dy);
+        let dist = s.cube_distance();
         let low = s.tcp.z < HOVER_Z - 0.015;
         let tolerance = if low { 0.012 } else { 0.005 };
         let aligned = dist < tolerance && yaw_err.abs() < 0.06;

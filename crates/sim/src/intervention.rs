@@ -538,7 +538,7 @@ mod tests {
         let mut env = CubePick::new(cfg()).unwrap();
         env.reset(2).unwrap();
         let start = env.state().cube_pos;
-        let far = (start.x - env.state().tcp.x).hypot(start.y - env.state().tcp.y);
+        let far = env.state().cube_distance();
         assert!(far > 0.05, "seed 2 starts {far} m from the cube");
         let hc = HumanConfig {
             trigger,

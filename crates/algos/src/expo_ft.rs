@@ -14,8 +14,8 @@ use std::sync::Arc;
 use expo_core::{ActionSpec, Observation, ObservationSpec};
 use expo_nets::{
     images_to_tensor, polyak_update, rows_to_tensor, share_variables, EnsembleConfig, EnsembleMlp,
-    FlowConfig, FlowPolicy, ObsEncoder, ObsEncoderConfig, TanhGaussian, TanhGaussianConfig,
-    Temperature, TemperatureConfig,
+    FlowConfig, FlowPolicy, FusedEncoders, ObsEncoder, ObsEncoderConfig, TanhGaussian,
+    TanhGaussianConfig, Temperature, TemperatureConfig,
 };
 use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
 use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom, Timeout};
@@ -138,6 +138,12 @@ pub struct ExpoFtConfig {
     /// is then unused): a GPU setting (see configs/pi05-*.toml).
     pub pi05: Option<Pi05PolicyConfig>,
     pub augment: AugmentConfig,
+    /// At a decision, run the base's and the critic's image encoders as one
+    /// grouped network ([`FusedEncoders`]: the same features up to float
+    /// rounding, ~25% less encoder time at batch 1); `false` runs them one
+    /// by one. Where the two encoders' configurations differ, the critic's
+    /// cameras are fused alone.
+    pub fuse_acting_encoders: bool,
 }
 
 impl Default for ExpoFtConfig {
@@ -168,6 +174,7 @@ impl Default for ExpoFtConfig {
             base: FlowConfig::default(),
             pi05: None,
             augment: AugmentConfig::default(),
+            fuse_acting_encoders: true,
         }
     }
 }
@@ -475,9 +482,26 @@ impl Base {
         steps: usize,
         a: i64,
     ) -> Result<Tensor, AgentError> {
+        self.propose_encoded(obs, None, n, c, steps, a)
+    }
+
+    /// [`Base::propose`], with the flow policy's encoder features of `obs`
+    /// given where they were computed already (by [`FusedEncoders`]).
+    fn propose_encoded(
+        &self,
+        obs: &ObsTensors,
+        features: Option<Tensor>,
+        n: i64,
+        c: usize,
+        steps: usize,
+        a: i64,
+    ) -> Result<Tensor, AgentError> {
         let chunks = match self {
             Base::Flow(policy) => {
-                let features = policy.encode(&obs.images, &obs.proprio)?;
+                let features = match features {
+                    Some(f) => f,
+                    None => policy.encode(&obs.images, &obs.proprio)?,
+                };
                 policy.sample_n(&features, n, steps)?
             }
             Base::Pi05(policy) => policy
@@ -485,6 +509,14 @@ impl Base {
                 .map_err(pi05_error)?,
         };
         Ok(chunks.narrow(1, 0, c as i64 * a))
+    }
+
+    /// The flow policy's observation encoder (pi0.5 has none of this kind).
+    fn encoder(&self) -> Option<&ObsEncoder> {
+        match self {
+            Base::Flow(policy) => Some(policy.encoder()),
+            Base::Pi05(_) => None,
+        }
     }
 
     /// The flow-matching loss of target chunks `[B, H*A]`, back-propagated
@@ -635,10 +667,14 @@ impl RoundTimings {
 pub struct DecisionTimings {
     /// The observation made tensors.
     pub input: f64,
-    /// The base policy's N chunks: its encoder and the flow's Euler steps.
+    /// The base policy's N chunks: its encoder and the flow's Euler steps
+    /// (the steps alone where `fused_encoders`).
     pub propose: f64,
-    /// The critic's encoder on the observation.
+    /// The critic's encoder on the observation (where `fused_encoders`,
+    /// the base's and the critic's in one grouped pass).
     pub critic_encoder: f64,
+    /// Whether the encoders ran fused ([`FusedEncoders`]: a published copy).
+    pub fused_encoders: bool,
     /// The edit policy on the N chunks, the 2N candidates' Q heads and the
     /// choice.
     pub edit_and_score: f64,
@@ -847,6 +883,7 @@ impl ExpoFt {
             critic: &self.critic,
             critic_target: &self.critic_target,
             edit: &self.edit,
+            fused: None,
         }
     }
 
@@ -1100,7 +1137,16 @@ impl ExpoFt {
         }
         let members = target_members(&mut self.rng, &self.cfg, self.device);
         let mut timings = DecisionTimings::default();
-        let decision = self.nets().act(obs, &members, &mut timings);
+        // The weights change between decisions here (a published copy
+        // keeps its fused snapshot until the next publish): fused afresh,
+        // the snapshot's time counted in the encoders'.
+        let t0 = std::time::Instant::now();
+        let fused = fuse_encoders(&self.cfg, &self.base, &self.critic);
+        let fuse_ms = ms_since(t0);
+        let mut nets = self.nets();
+        nets.fused = fused.as_ref();
+        let decision = nets.act(obs, &members, &mut timings);
+        timings.critic_encoder += fuse_ms;
         self.decision_timings = timings;
         decision
     }
@@ -1301,6 +1347,25 @@ struct ActingNets<'a> {
     critic: &'a Critic,
     critic_target: &'a EnsembleMlp,
     edit: &'a TanhGaussian,
+    /// The base's and the critic's encoders as one grouped network, where a
+    /// published copy built one (see [`fuse_encoders`]).
+    fused: Option<&'a FusedEncoders>,
+}
+
+/// The acting encoders fused: the flow base's and the critic's where their
+/// image configurations match, else the critic's cameras alone; `None`
+/// where neither can be (a camera-less layout) or `fuse_acting_encoders`
+/// is off.
+fn fuse_encoders(cfg: &ExpoFtConfig, base: &Base, critic: &Critic) -> Option<FusedEncoders> {
+    if !cfg.fuse_acting_encoders {
+        return None;
+    }
+    if let Some(b) = base.encoder() {
+        if let Ok(f) = FusedEncoders::new(&[b, &critic.encoder]) {
+            return Some(f);
+        }
+    }
+    FusedEncoders::new(&[&critic.encoder]).ok()
 }
 
 impl ActingNets<'_> {
@@ -1366,12 +1431,38 @@ impl ActingNets<'_> {
         let n = self.cfg.num_samples as i64;
         timings.input = ms_since(t0);
         tch::no_grad(|| {
-            let t0 = std::time::Instant::now();
-            let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
-            timings.propose = ms_since(t0);
-            let t0 = std::time::Instant::now();
-            let features = self.critic.features(&t)?;
-            timings.critic_encoder = ms_since(t0);
+            let (base, features) = match self.fused.filter(|f| f.accepts(&t.images)) {
+                Some(fused) => {
+                    let t0 = std::time::Instant::now();
+                    let mut encoded = fused.forward(&t.images, &t.proprio)?;
+                    // The critic's features last, the base's (if fused) before.
+                    let features = encoded
+                        .pop()
+                        .expect("FusedEncoders holds at least one encoder");
+                    timings.critic_encoder = ms_since(t0);
+                    timings.fused_encoders = true;
+                    let t0 = std::time::Instant::now();
+                    let base = self.base.propose_encoded(
+                        &t,
+                        encoded.pop(),
+                        n,
+                        c,
+                        self.cfg.flow_steps,
+                        a,
+                    )?;
+                    timings.propose = ms_since(t0);
+                    (base, features)
+                }
+                None => {
+                    let t0 = std::time::Instant::now();
+                    let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
+                    timings.propose = ms_since(t0);
+                    let t0 = std::time::Instant::now();
+                    let features = self.critic.features(&t)?;
+                    timings.critic_encoder = ms_since(t0);
+                    (base, features)
+                }
+            };
             let t0 = std::time::Instant::now();
             let choice = self.otf(&features, &base, members)?;
             timings.edit_and_score = ms_since(t0);
@@ -1429,6 +1520,10 @@ pub struct OtfPolicy {
     /// The base store's frozen variables: shared with the agent (or with
     /// the other copies on this device), never copied at a publish.
     frozen: Arc<BTreeSet<String>>,
+    /// The encoders fused for acting: a snapshot of the weights, rebuilt
+    /// whenever they are copied in.
+    fused: Option<FusedEncoders>,
+    timings: DecisionTimings,
     rng: ChaCha8Rng,
     version: u64,
 }
@@ -1475,6 +1570,8 @@ impl OtfPolicy {
             edit_vs,
             edit,
             frozen,
+            fused: None,
+            timings: DecisionTimings::default(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             version: 0,
         })
@@ -1489,6 +1586,7 @@ impl OtfPolicy {
             critic: &self.critic,
             critic_target: &self.critic_target,
             edit: &self.edit,
+            fused: self.fused.as_ref(),
         }
     }
 
@@ -1522,8 +1620,14 @@ impl OtfPolicy {
             let skip = if i == 0 { &*self.frozen } else { &none };
             expo_nets::hard_copy_except(t, f, skip)?;
         }
+        self.fused = fuse_encoders(&self.cfg, &self.base, &self.critic);
         self.version = version;
         Ok(())
+    }
+
+    /// Where the last [`Policy::act`] decision's time went.
+    pub fn last_decision_timings(&self) -> &DecisionTimings {
+        &self.timings
     }
 
     /// Where this copy lives.
@@ -1581,8 +1685,10 @@ impl Policy for OtfPolicy {
             return base_decision(self.nets().act_base(obs)?);
         }
         let members = target_members(&mut self.rng, &self.cfg, self.device);
-        self.nets()
-            .act(obs, &members, &mut DecisionTimings::default())
+        let mut timings = DecisionTimings::default();
+        let decision = self.nets().act(obs, &members, &mut timings);
+        self.timings = timings;
+        decision
     }
     fn act_base(&mut self, obs: &Observation) -> Result<Vec<f32>, AgentError> {
         reseed_torch(&mut self.rng);

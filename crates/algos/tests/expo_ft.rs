@@ -206,6 +206,51 @@ fn the_base_steps_draw_their_own_batches_except_the_first_on_all_data() {
     }
 }
 
+/// The fused acting encoders decide as the encoders one by one (same
+/// seeds: the same chunk and Q up to float rounding), for the agent and a
+/// published copy, with the base's and critic's encoders alike (both
+/// fused) and different (the critic's alone).
+#[test]
+fn fused_acting_encoders_decide_as_the_unfused_ones() {
+    use expo_algos::Policy;
+    let _t = torch_lock();
+    let (_, obs) = tiny_agent();
+    let mut wider = tiny_config();
+    wider.base.encoder.image.filters = 8;
+    for cfg in [tiny_config(), wider] {
+        let unfused_cfg = ExpoFtConfig {
+            fuse_acting_encoders: false,
+            ..cfg.clone()
+        };
+        let mut fused = ExpoFt::new(cfg, tiny_layout(), 3, Device::Cpu).unwrap();
+        let mut unfused = ExpoFt::new(unfused_cfg, tiny_layout(), 3, Device::Cpu).unwrap();
+        let mut copy = fused.acting_copy(5).unwrap();
+        let mut unfused_copy = unfused.acting_copy(5).unwrap();
+        for _ in 0..3 {
+            let (a, b) = (fused.act(&obs).unwrap(), unfused.act(&obs).unwrap());
+            assert!(fused.last_decision_timings().fused_encoders);
+            assert!(!unfused.last_decision_timings().fused_encoders);
+            let (c, d) = (
+                Policy::act(&mut copy, &obs).unwrap(),
+                Policy::act(&mut unfused_copy, &obs).unwrap(),
+            );
+            assert!(copy.last_decision_timings().fused_encoders);
+            assert!(!unfused_copy.last_decision_timings().fused_encoders);
+            for ((x, y), who) in [((&a, &b), "agent"), ((&c, &d), "copy")] {
+                assert_eq!(x.edited, y.edited, "{who}");
+                assert!((x.q - y.q).abs() < 1e-5, "{who}: Q {} vs {}", x.q, y.q);
+                let diff = x
+                    .chunk
+                    .iter()
+                    .zip(&y.chunk)
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(diff < 1e-5, "{who}: chunks differ by {diff}");
+            }
+        }
+    }
+}
+
 #[test]
 fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     use expo_algos::Policy;

@@ -255,6 +255,17 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     decisions.sort_by(|a, b| a.total().total_cmp(&b.total()));
     let d = decisions[decisions.len() / 2].clone();
     let act = d.total();
+    // A published copy (what actors and evaluations act with) keeps its
+    // fused encoders between publishes; the agent fuses at every decision.
+    let mut published = agent.acting_copy(0)?;
+    let mut copy_decisions = Vec::new();
+    expo_algos::Policy::act(&mut published, &obs)?; // warm-up
+    for _ in 0..DECISION_REPS {
+        expo_algos::Policy::act(&mut published, &obs)?;
+        copy_decisions.push(published.last_decision_timings().clone());
+    }
+    copy_decisions.sort_by(|a, b| a.total().total_cmp(&b.total()));
+    let pd = copy_decisions[copy_decisions.len() / 2].clone();
     let mut parts = Vec::new();
     let round = time(&mut || {
         agent.update(|r, n, _| batch(r, n))?;
@@ -295,15 +306,32 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
         "  OTF decision ({}+{} candidates, {} Euler steps):    {act:>8.2} ms",
         agent_cfg.num_samples, agent_cfg.num_samples, agent_cfg.flow_steps
     );
-    println!("  where a decision goes (median decision of {DECISION_REPS}, ms and share):");
-    for (name, ms) in [
-        ("observation -> tensors", d.input),
-        ("base encoder + N flow samples", d.propose),
-        ("critic encoder", d.critic_encoder),
-        ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
-        ("chunk read back", d.output),
-    ] {
-        print_share(name, ms, d.total(), 2);
+    println!(
+        "  OTF decision of a published copy (actors, evaluation): {:>8.2} ms",
+        pd.total()
+    );
+    for (whose, d) in [("the agent's", &d), ("a published copy's", &pd)] {
+        println!("  where {whose} decision goes (median of {DECISION_REPS}, ms and share):");
+        let parts = if d.fused_encoders {
+            [
+                ("observation -> tensors", d.input),
+                ("base + critic encoders, fused", d.critic_encoder),
+                ("N flow samples", d.propose),
+                ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
+                ("chunk read back", d.output),
+            ]
+        } else {
+            [
+                ("observation -> tensors", d.input),
+                ("base encoder + N flow samples", d.propose),
+                ("critic encoder", d.critic_encoder),
+                ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
+                ("chunk read back", d.output),
+            ]
+        };
+        for (name, ms) in parts {
+            print_share(name, ms, d.total(), 2);
+        }
     }
     let flops = Flops::of(&agent, &agent_cfg, args.image_size);
     let peak = cpu_peak_flops(i64::from(tch::get_num_threads()));

@@ -204,11 +204,11 @@ pub fn group_count(channels: i64, max_groups: i64) -> i64 {
 /// A bias-free `k x k` convolution (padding `k / 2`), in float32 or, where
 /// `bf16`, in bfloat16.
 #[derive(Debug)]
-struct Conv {
+pub(crate) struct Conv {
     inner: nn::Conv2D,
-    stride: i64,
-    padding: i64,
-    bf16: bool,
+    pub(crate) stride: i64,
+    pub(crate) padding: i64,
+    pub(crate) bf16: bool,
 }
 
 impl Conv {
@@ -229,7 +229,7 @@ impl Conv {
             .to_kind(Kind::Float)
     }
 
-    fn ws(&self) -> &Tensor {
+    pub(crate) fn ws(&self) -> &Tensor {
         &self.inner.ws
     }
 }
@@ -266,7 +266,7 @@ fn group_norm(path: nn::Path, channels: i64, max_groups: i64) -> nn::GroupNorm {
 
 /// Every `stride`-th row and column of `x [B, C, H, W]`, from the first:
 /// the pixels a 1x1 convolution of that stride reads.
-fn subsample(x: &Tensor, stride: i64) -> Tensor {
+pub(crate) fn subsample(x: &Tensor, stride: i64) -> Tensor {
     if stride == 1 {
         return x.shallow_clone();
     }
@@ -275,13 +275,13 @@ fn subsample(x: &Tensor, stride: i64) -> Tensor {
 }
 
 #[derive(Debug)]
-struct BasicBlock {
-    stride: i64,
-    conv1: Conv,
-    norm1: nn::GroupNorm,
-    conv2: Conv,
-    norm2: nn::GroupNorm,
-    proj: Option<(Conv, nn::GroupNorm)>,
+pub(crate) struct BasicBlock {
+    pub(crate) stride: i64,
+    pub(crate) conv1: Conv,
+    pub(crate) norm1: nn::GroupNorm,
+    pub(crate) conv2: Conv,
+    pub(crate) norm2: nn::GroupNorm,
+    pub(crate) proj: Option<(Conv, nn::GroupNorm)>,
 }
 
 impl BasicBlock {
@@ -326,14 +326,14 @@ impl BasicBlock {
 /// `[B, out_dim]` features in `(-1, 1)`. See the module docs.
 #[derive(Debug)]
 pub struct ResNetEncoder {
-    stem: Conv,
-    stem_norm: nn::GroupNorm,
-    stem_pool: bool,
-    blocks: Vec<BasicBlock>,
-    head: nn::Linear,
-    head_norm: nn::LayerNorm,
-    out_dim: i64,
-    pooling: Pooling,
+    pub(crate) stem: Conv,
+    pub(crate) stem_norm: nn::GroupNorm,
+    pub(crate) stem_pool: bool,
+    pub(crate) blocks: Vec<BasicBlock>,
+    pub(crate) head: nn::Linear,
+    pub(crate) head_norm: nn::LayerNorm,
+    pub(crate) out_dim: i64,
+    pub(crate) pooling: Pooling,
 }
 
 /// Per channel: softmax over the `h*w` positions, then the expected x and y
@@ -475,10 +475,11 @@ impl ObsEncoderConfig {
 /// `[B, n_cams * image.out_dim + proprio_dim_out]`.
 #[derive(Debug)]
 pub struct ObsEncoder {
-    cameras: Vec<(String, ResNetEncoder)>,
-    proprio: nn::Linear,
-    proprio_norm: nn::LayerNorm,
-    proprio_dim: i64,
+    pub(crate) cameras: Vec<(String, ResNetEncoder)>,
+    pub(crate) image_config: EncoderConfig,
+    pub(crate) proprio: nn::Linear,
+    pub(crate) proprio_norm: nn::LayerNorm,
+    pub(crate) proprio_dim: i64,
     out_dim: i64,
 }
 
@@ -528,6 +529,7 @@ impl ObsEncoder {
         let out_dim = encoders.len() as i64 * config.image.out_dim + config.proprio_dim_out;
         Ok(Self {
             cameras: encoders,
+            image_config: config.image.clone(),
             proprio: torch_linear(&(&p / "linear"), proprio_dim, config.proprio_dim_out),
             proprio_norm: layer_norm(&(&p / "norm"), config.proprio_dim_out),
             proprio_dim,

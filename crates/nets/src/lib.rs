@@ -8,6 +8,7 @@
 //! - [`tanh_gaussian`]: [`TanhGaussian`], the squashed Gaussian policy head.
 //! - [`temperature`]: [`Temperature`], the learned entropy coefficient.
 //! - [`flow`]: [`FlowPolicy`], a flow-matching policy over action chunks.
+//! - [`fused`]: [`FusedEncoders`], several encoders as one grouped network (acting).
 //! - [`polyak`]: [`polyak_update`] and [`hard_copy`] for target networks.
 //!
 //! Every network takes an `nn::Path` and names its weights below it, so
@@ -23,6 +24,7 @@ pub mod encoder;
 pub mod ensemble;
 pub mod error;
 pub mod flow;
+pub mod fused;
 pub mod mlp;
 pub mod polyak;
 pub mod tanh_gaussian;
@@ -34,6 +36,7 @@ pub use encoder::{
 pub use ensemble::{EnsembleConfig, EnsembleMlp};
 pub use error::NetsError;
 pub use flow::{FlowConfig, FlowPolicy};
+pub use fused::FusedEncoders;
 pub use mlp::{Activation, Mlp, MlpConfig};
 pub use polyak::{hard_copy, hard_copy_except, polyak_update, share_variables};
 pub use tanh_gaussian::{tanh_gaussian_log_prob, TanhGaussian, TanhGaussianConfig, TanhSample};

@@ -293,23 +293,30 @@ impl FlowPolicy {
                     Some(bias) => p + bias,
                     None => p,
                 });
+        // The times' parts of all steps come from one embedding and one
+        // matmul, added to the features' part at once: `[steps, B, W]`.
         let d = self.chunk_dim();
-        let split_step = |x: &Tensor, fixed: &Tensor, t_k: f64| -> Option<Tensor> {
-            let t = Tensor::full([1], t_k, (features.kind(), features.device()));
-            let emb = sinusoid(&t, self.time_embed_dim);
-            let px = self.velocity.first_part(x, f)?;
-            let pt = self.velocity.first_part(&emb, f + d)?;
-            Some(self.velocity.forward_after_first(px + fixed + pt))
-        };
-        for k in 0..steps {
-            let t_k = 1.0 - k as f64 / steps as f64;
-            let v = fixed
-                .as_ref()
-                .and_then(|fixed| split_step(&x, fixed, t_k))
-                .unwrap_or_else(|| {
-                    let t = Tensor::full([b], t_k, (features.kind(), features.device()));
-                    self.velocity_unchecked(features, &x, &t)
-                });
+        let opts = (features.kind(), features.device());
+        let times: Vec<f64> = (0..steps).map(|k| 1.0 - k as f64 / steps as f64).collect();
+        let fixed_at = fixed.and_then(|fixed| {
+            let t = Tensor::from_slice(&times).to_kind(opts.0).to_device(opts.1);
+            let pt = self
+                .velocity
+                .first_part(&sinusoid(&t, self.time_embed_dim), f + d)?;
+            Some(fixed.unsqueeze(0) + pt.unsqueeze(1))
+        });
+        for (k, &t_k) in times.iter().enumerate() {
+            let split = fixed_at.as_ref().and_then(|fixed_at| {
+                let px = self.velocity.first_part(&x, f)?;
+                Some(
+                    self.velocity
+                        .forward_after_first(px + fixed_at.get(k as i64)),
+                )
+            });
+            let v = split.unwrap_or_else(|| {
+                let t = Tensor::full([b], t_k, opts);
+                self.velocity_unchecked(features, &x, &t)
+            });
             x = &x + v * dt;
         }
         Ok(x.clamp(-1.0, 1.0))

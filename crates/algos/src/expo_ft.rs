@@ -1397,7 +1397,10 @@ impl ActingNets<'_> {
         let n = self.cfg.num_samples as i64;
         let d = base.size()[1];
         let edit_in = features.repeat_interleave_self_int(n, 0, None);
-        let (edited, _) = self.edit_chunks(&edit_in, base, false)?;
+        // The edits alone: no log-prob is needed to choose.
+        let x = Tensor::cat(&[&edit_in, base], 1);
+        let u = self.edit.sample_action(&x, false)?;
+        let edited = (base + u * self.cfg.edit_scale).clamp(-1.0, 1.0);
         // Candidates [B, 2N, D]: the N base chunks, then their N edits.
         let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
         let flat = candidates.view([b * 2 * n, d]);

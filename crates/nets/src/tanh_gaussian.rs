@@ -179,4 +179,15 @@ impl TanhGaussian {
             log_prob,
         })
     }
+
+    /// The action of [`TanhGaussian::sample`] alone (the same draw from
+    /// libtorch's generator), without its log-prob: what acting needs.
+    pub fn sample_action(&self, x: &Tensor, deterministic: bool) -> Result<Tensor> {
+        let GaussianParams { mean, log_std } = self.params(x)?;
+        Ok(if deterministic {
+            mean.tanh()
+        } else {
+            (&mean + log_std.exp() * mean.randn_like()).tanh()
+        })
+    }
 }

@@ -124,3 +124,27 @@ fn log_std_is_clamped_to_the_configured_range() {
     };
     assert!(TanhGaussian::new(vs.root() / "bad", 2, 2, &bad).is_err());
 }
+
+/// `sample_action` draws what `sample` does from the same generator state,
+/// stochastic and deterministic.
+#[test]
+fn sample_action_is_samples_action_from_the_same_draw() {
+    let _rng = common::seed(5);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let head = TanhGaussian::new(vs.root() / "edit", 6, 3, &TanhGaussianConfig::default()).unwrap();
+    let x = Tensor::randn([4, 6], (Kind::Float, Device::Cpu));
+    for deterministic in [false, true] {
+        tch::manual_seed(9);
+        let full = head.sample(&x, deterministic).unwrap().action;
+        tch::manual_seed(9);
+        let alone = head.sample_action(&x, deterministic).unwrap();
+        assert_eq!(full.size(), alone.size());
+        let d = (&full - &alone).abs().max().double_value(&[]);
+        assert_eq!(d, 0.0, "deterministic = {deterministic}");
+    }
+    // The next draw differs (the comparison above is not vacuous).
+    tch::manual_seed(9);
+    let first = head.sample_action(&x, false).unwrap();
+    let next = head.sample_action(&x, false).unwrap();
+    assert!((&next - &first).abs().max().double_value(&[]) > 1e-4);
+}

@@ -114,6 +114,16 @@ pub fn ranges(panel: &Panel) -> ((f64, f64), (f64, f64)) {
     ((x_lo, x_hi), (y_lo, y_hi))
 }
 
+/// The largest title font size from 20 down to 11 at which `title` is at
+/// most `room` pixels wide (by `width(text, size)`); 11 if none is.
+fn title_font_size(title: &str, room: u32, width: impl Fn(&str, f64) -> u32) -> f64 {
+    (11..=20)
+        .rev()
+        .map(f64::from)
+        .find(|&size| width(title, size) <= room)
+        .unwrap_or(11.0)
+}
+
 fn rgb(c: [u8; 3]) -> RGBColor {
     RGBColor(c[0], c[1], c[2])
 }
@@ -124,7 +134,15 @@ fn draw_panel<DB: DrawingBackend>(
 ) -> Result<(), String> {
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| format!("{e:?}");
     let (header, body) = area.split_vertically(HEADER_H);
-    let title = (FONT, 20).into_font().color(&BLACK);
+    // A long title shrinks to fit its panel (it would run into the next one).
+    let room = header.dim_in_pixel().0.saturating_sub(20);
+    let size = title_font_size(&panel.title, room, |text, size| {
+        header
+            .estimate_text_size(text, &(FONT, size).into_font().color(&BLACK))
+            .map(|(w, _)| w)
+            .unwrap_or(u32::MAX)
+    });
+    let title = (FONT, size).into_font().color(&BLACK);
     header
         .draw(&Text::new(panel.title.clone(), (14, 6), title))
         .map_err(err)?;
@@ -241,6 +259,19 @@ pub fn write_rgb_png(path: &Path, image: &Image) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A short title keeps the full size; a long one shrinks until it fits
+    /// (here widths are 10 px per character at size 20, in proportion).
+    #[test]
+    fn long_titles_shrink_to_fit_their_panel() {
+        let width = |t: &str, size: f64| (t.len() as f64 * size / 2.0) as u32;
+        assert_eq!(title_font_size("short", 500, width), 20.0);
+        let long = "x".repeat(70); // 700 px at 20, 490 at 14
+        let size = title_font_size(&long, 500, width);
+        assert_eq!(size, 14.0);
+        assert!(width(&long, size) <= 500 && width(&long, size + 1.0) > 500);
+        assert_eq!(title_font_size(&"x".repeat(500), 500, width), 11.0);
+    }
 
     #[test]
     fn tick_labels_keep_their_fraction() {

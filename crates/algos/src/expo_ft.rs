@@ -140,9 +140,10 @@ pub struct ExpoFtConfig {
     pub augment: AugmentConfig,
     /// At a decision, run the base's and the critic's image encoders as one
     /// grouped network ([`FusedEncoders`]: the same features up to float
-    /// rounding, ~25% less encoder time at batch 1); `false` runs them one
-    /// by one. Where the two encoders' configurations differ, the critic's
-    /// cameras are fused alone.
+    /// rounding, in fewer and larger convolutions; docs/results.md has the
+    /// decision's time with and without); `false` runs them one by one.
+    /// Where the two encoders' configurations differ, the critic's cameras
+    /// are fused alone.
     pub fuse_acting_encoders: bool,
 }
 
@@ -673,7 +674,9 @@ pub struct DecisionTimings {
     /// The critic's encoder on the observation (where `fused_encoders`,
     /// the base's and the critic's in one grouped pass).
     pub critic_encoder: f64,
-    /// Whether the encoders ran fused ([`FusedEncoders`]: a published copy).
+    /// Whether the encoders ran fused ([`FusedEncoders`], on by default:
+    /// `fuse_acting_encoders`); the fusing's own time is in
+    /// `critic_encoder`.
     pub fused_encoders: bool,
     /// The edit policy on the N chunks, the 2N candidates' Q heads and the
     /// choice.
@@ -883,7 +886,6 @@ impl ExpoFt {
             critic: &self.critic,
             critic_target: &self.critic_target,
             edit: &self.edit,
-            fused: None,
         }
     }
 
@@ -1137,16 +1139,7 @@ impl ExpoFt {
         }
         let members = target_members(&mut self.rng, &self.cfg, self.device);
         let mut timings = DecisionTimings::default();
-        // The weights change between decisions here (a published copy
-        // keeps its fused snapshot until the next publish): fused afresh,
-        // the snapshot's time counted in the encoders'.
-        let t0 = std::time::Instant::now();
-        let fused = fuse_encoders(&self.cfg, &self.base, &self.critic);
-        let fuse_ms = ms_since(t0);
-        let mut nets = self.nets();
-        nets.fused = fused.as_ref();
-        let decision = nets.act(obs, &members, &mut timings);
-        timings.critic_encoder += fuse_ms;
+        let decision = self.nets().act(obs, &members, &mut timings);
         self.decision_timings = timings;
         decision
     }
@@ -1347,9 +1340,6 @@ struct ActingNets<'a> {
     critic: &'a Critic,
     critic_target: &'a EnsembleMlp,
     edit: &'a TanhGaussian,
-    /// The base's and the critic's encoders as one grouped network, where a
-    /// published copy built one (see [`fuse_encoders`]).
-    fused: Option<&'a FusedEncoders>,
 }
 
 /// The acting encoders fused: the flow base's and the critic's where their
@@ -1434,9 +1424,15 @@ impl ActingNets<'_> {
         let n = self.cfg.num_samples as i64;
         timings.input = ms_since(t0);
         tch::no_grad(|| {
-            let (base, features) = match self.fused.filter(|f| f.accepts(&t.images)) {
+            // The encoders fused afresh at every decision, from the weights
+            // as they are now (a snapshot kept between decisions measured
+            // no faster: oneDNN prepares its weights on every call), so no
+            // weight update can leave a stale copy behind.
+            let t0 = std::time::Instant::now();
+            let fused =
+                fuse_encoders(self.cfg, self.base, self.critic).filter(|f| f.accepts(&t.images));
+            let (base, features) = match fused {
                 Some(fused) => {
-                    let t0 = std::time::Instant::now();
                     let mut encoded = fused.forward(&t.images, &t.proprio)?;
                     // The critic's features last, the base's (if fused) before.
                     let features = encoded
@@ -1457,7 +1453,6 @@ impl ActingNets<'_> {
                     (base, features)
                 }
                 None => {
-                    let t0 = std::time::Instant::now();
                     let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
                     timings.propose = ms_since(t0);
                     let t0 = std::time::Instant::now();
@@ -1523,9 +1518,6 @@ pub struct OtfPolicy {
     /// The base store's frozen variables: shared with the agent (or with
     /// the other copies on this device), never copied at a publish.
     frozen: Arc<BTreeSet<String>>,
-    /// The encoders fused for acting: a snapshot of the weights, rebuilt
-    /// whenever they are copied in.
-    fused: Option<FusedEncoders>,
     timings: DecisionTimings,
     rng: ChaCha8Rng,
     version: u64,
@@ -1573,7 +1565,6 @@ impl OtfPolicy {
             edit_vs,
             edit,
             frozen,
-            fused: None,
             timings: DecisionTimings::default(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             version: 0,
@@ -1589,7 +1580,6 @@ impl OtfPolicy {
             critic: &self.critic,
             critic_target: &self.critic_target,
             edit: &self.edit,
-            fused: self.fused.as_ref(),
         }
     }
 
@@ -1623,7 +1613,6 @@ impl OtfPolicy {
             let skip = if i == 0 { &*self.frozen } else { &none };
             expo_nets::hard_copy_except(t, f, skip)?;
         }
-        self.fused = fuse_encoders(&self.cfg, &self.base, &self.critic);
         self.version = version;
         Ok(())
     }

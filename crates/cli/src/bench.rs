@@ -255,8 +255,7 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     decisions.sort_by(|a, b| a.total().total_cmp(&b.total()));
     let d = decisions[decisions.len() / 2].clone();
     let act = d.total();
-    // A published copy (what actors and evaluations act with) keeps its
-    // fused encoders between publishes; the agent fuses at every decision.
+    // A published copy: what actors, replicas and evaluations act with.
     let mut published = agent.acting_copy(0)?;
     let mut copy_decisions = Vec::new();
     expo_algos::Policy::act(&mut published, &obs)?; // warm-up

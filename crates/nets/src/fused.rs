@@ -3,8 +3,8 @@
 //!
 //! At a decision (batch 1) the acting path encodes one observation with the
 //! base policy's encoder and with the critic's: two cameras each, four small
-//! ResNets whose convolutions are too small to keep a core busy, so their
-//! time goes to per-operation overhead. Side by side on the channel axis
+//! ResNets, each of whose convolutions is a call with its own set-up for a
+//! few megaflops. Side by side on the channel axis
 //! they are one ResNet with `G = cameras x encoders` convolution groups: the
 //! stem reads each camera's image once (groups = cameras, each writing the
 //! channels of every encoder), every later convolution and GroupNorm runs
@@ -230,6 +230,15 @@ impl FusedEncoders {
                     format!("encoder {i} has {} cameras, encoder 0 {k}", e.cameras.len()),
                 ));
             }
+            if e.proprio_dim != first.proprio_dim {
+                return Err(config_error(
+                    "proprio_dim",
+                    format!(
+                        "encoder {i} takes {}-d proprio, encoder 0 {}-d",
+                        e.proprio_dim, first.proprio_dim
+                    ),
+                ));
+            }
             if e.image_config != first.image_config {
                 return Err(config_error(
                     "image",
@@ -310,15 +319,20 @@ impl FusedEncoders {
         self.encoders
     }
 
-    /// Whether `images` can run fused: one per camera, all of one size.
+    /// Whether `images` can run fused: one `[B, 3, H, W]` per camera, all
+    /// of one shape.
     pub fn accepts(&self, images: &[Tensor]) -> bool {
+        let Some(first) = images.first() else {
+            return false;
+        };
+        let shape = first.size();
         images.len() == self.cameras
-            && images
-                .iter()
-                .all(|i| i.dim() == 4 && i.size()[1..] == images[0].size()[1..])
+            && shape.len() == 4
+            && shape[1] == 3
+            && images.iter().all(|i| i.size() == shape)
     }
 
-    /// `images`: one `[B, 3, H, W]` per camera, all of one size, `proprio
+    /// `images`: one `[B, 3, H, W]` per camera, all of one shape, `proprio
     /// [B, P]` -> each encoder's features, as its own
     /// [`ObsEncoder::forward`] would give them (in the order `new` took
     /// the encoders).
@@ -326,7 +340,7 @@ impl FusedEncoders {
         if !self.accepts(images) {
             return Err(NetsError::Shape {
                 what: "FusedEncoders images".into(),
-                expected: format!("{} tensors [B, 3, H, W] of one size", self.cameras),
+                expected: format!("{} tensors [B, 3, H, W] of one shape", self.cameras),
                 got: images.iter().flat_map(|i| i.size()).collect(),
             });
         }
@@ -472,7 +486,17 @@ mod tests {
         let err = fused
             .forward(&mixed, &Tensor::zeros([1, 5], opts))
             .unwrap_err();
-        assert!(err.to_string().contains("of one size"), "{err}");
+        assert!(err.to_string().contains("of one shape"), "{err}");
+        let batches = [
+            Tensor::rand([1, 3, 32, 32], opts),
+            Tensor::rand([2, 3, 32, 32], opts),
+        ];
+        assert!(!fused.accepts(&batches));
+        assert!(!fused.accepts(&[]));
+        let p4 =
+            ObsEncoder::new(vs.root() / "d", &["side", "wrist"], 4, &Default::default()).unwrap();
+        let err = FusedEncoders::new(&[&a, &p4]).unwrap_err().to_string();
+        assert!(err.contains("4-d proprio"), "{err}");
         let same = [
             Tensor::rand([1, 3, 32, 32], opts),
             Tensor::rand([1, 3, 32, 32], opts),

@@ -668,16 +668,15 @@ impl RoundTimings {
 pub struct DecisionTimings {
     /// The observation made tensors.
     pub input: f64,
-    /// The base policy's N chunks: its encoder and the flow's Euler steps
-    /// (the steps alone where `fused_encoders`).
-    pub propose: f64,
-    /// The critic's encoder on the observation (where `fused_encoders`,
-    /// the base's and the critic's in one grouped pass).
-    pub critic_encoder: f64,
+    /// The image encoders on the observation: the critic's and the flow
+    /// base's (pi0.5 encodes inside `propose`), fused or one by one.
+    pub encoders: f64,
     /// Whether the encoders ran fused ([`FusedEncoders`], on by default:
-    /// `fuse_acting_encoders`); the fusing's own time is in
-    /// `critic_encoder`.
+    /// `fuse_acting_encoders`; the fusing's own time is in `encoders`).
     pub fused_encoders: bool,
+    /// The base policy's N chunks from the encoded observation: the flow's
+    /// Euler steps.
+    pub propose: f64,
     /// The edit policy on the N chunks, the 2N candidates' Q heads and the
     /// choice.
     pub edit_and_score: f64,
@@ -687,7 +686,7 @@ pub struct DecisionTimings {
 
 impl DecisionTimings {
     pub fn total(&self) -> f64 {
-        self.input + self.propose + self.critic_encoder + self.edit_and_score + self.output
+        self.input + self.encoders + self.propose + self.edit_and_score + self.output
     }
 }
 
@@ -1369,9 +1368,14 @@ impl ActingNets<'_> {
     ) -> Result<(Tensor, Tensor), AgentError> {
         let x = Tensor::cat(&[features, chunks], 1);
         let s = self.edit.sample(&x, deterministic)?;
-        let edited = (chunks + s.action * self.cfg.edit_scale).clamp(-1.0, 1.0);
+        let edited = self.apply_edit(chunks, &s.action);
         let log_prob = scaled_edit_log_prob(&s.log_prob, chunks.size()[1], self.cfg.edit_scale);
         Ok((edited, log_prob))
+    }
+
+    /// `chunks + beta * u`, kept in the action box.
+    fn apply_edit(&self, chunks: &Tensor, u: &Tensor) -> Tensor {
+        (chunks + u * self.cfg.edit_scale).clamp(-1.0, 1.0)
     }
 
     /// OTF selection among `base [B*N, C*A]` and their edits, scored by the
@@ -1388,9 +1392,10 @@ impl ActingNets<'_> {
         let d = base.size()[1];
         let edit_in = features.repeat_interleave_self_int(n, 0, None);
         // The edits alone: no log-prob is needed to choose.
-        let x = Tensor::cat(&[&edit_in, base], 1);
-        let u = self.edit.sample_action(&x, false)?;
-        let edited = (base + u * self.cfg.edit_scale).clamp(-1.0, 1.0);
+        let u = self
+            .edit
+            .sample_action(&Tensor::cat(&[&edit_in, base], 1), false)?;
+        let edited = self.apply_edit(base, &u);
         // Candidates [B, 2N, D]: the N base chunks, then their N edits.
         let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
         let flat = candidates.view([b * 2 * n, d]);
@@ -1429,38 +1434,33 @@ impl ActingNets<'_> {
             // no faster: oneDNN prepares its weights on every call), so no
             // weight update can leave a stale copy behind.
             let t0 = std::time::Instant::now();
-            let fused =
-                fuse_encoders(self.cfg, self.base, self.critic).filter(|f| f.accepts(&t.images));
-            let (base, features) = match fused {
+            let fused = FusedEncoders::fusable(&t.images)
+                .then(|| fuse_encoders(self.cfg, self.base, self.critic))
+                .flatten();
+            timings.fused_encoders = fused.is_some();
+            let (base_features, features) = match fused {
                 Some(fused) => {
-                    let mut encoded = fused.forward(&t.images, &t.proprio)?;
                     // The critic's features last, the base's (if fused) before.
-                    let features = encoded
+                    let mut encoded = fused.forward(&t.images, &t.proprio)?;
+                    let critic = encoded
                         .pop()
                         .expect("FusedEncoders holds at least one encoder");
-                    timings.critic_encoder = ms_since(t0);
-                    timings.fused_encoders = true;
-                    let t0 = std::time::Instant::now();
-                    let base = self.base.propose_encoded(
-                        &t,
-                        encoded.pop(),
-                        n,
-                        c,
-                        self.cfg.flow_steps,
-                        a,
-                    )?;
-                    timings.propose = ms_since(t0);
-                    (base, features)
+                    (encoded.pop(), critic)
                 }
                 None => {
-                    let base = self.base.propose(&t, n, c, self.cfg.flow_steps, a)?;
-                    timings.propose = ms_since(t0);
-                    let t0 = std::time::Instant::now();
-                    let features = self.critic.features(&t)?;
-                    timings.critic_encoder = ms_since(t0);
-                    (base, features)
+                    let base = match self.base.encoder() {
+                        Some(e) => Some(e.forward(&t.images, &t.proprio)?),
+                        None => None,
+                    };
+                    (base, self.critic.features(&t)?)
                 }
             };
+            timings.encoders = ms_since(t0);
+            let t0 = std::time::Instant::now();
+            let base =
+                self.base
+                    .propose_encoded(&t, base_features, n, c, self.cfg.flow_steps, a)?;
+            timings.propose = ms_since(t0);
             let t0 = std::time::Instant::now();
             let choice = self.otf(&features, &base, members)?;
             timings.edit_and_score = ms_since(t0);

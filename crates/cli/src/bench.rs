@@ -311,23 +311,18 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     );
     for (whose, d) in [("the agent's", &d), ("a published copy's", &pd)] {
         println!("  where {whose} decision goes (median of {DECISION_REPS}, ms and share):");
-        let parts = if d.fused_encoders {
-            [
-                ("observation -> tensors", d.input),
-                ("base + critic encoders, fused", d.critic_encoder),
-                ("N flow samples", d.propose),
-                ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
-                ("chunk read back", d.output),
-            ]
+        let encoders = if d.fused_encoders {
+            "base + critic encoders, fused"
         } else {
-            [
-                ("observation -> tensors", d.input),
-                ("base encoder + N flow samples", d.propose),
-                ("critic encoder", d.critic_encoder),
-                ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
-                ("chunk read back", d.output),
-            ]
+            "base + critic encoders, one by one"
         };
+        let parts = [
+            ("observation -> tensors", d.input),
+            (encoders, d.encoders),
+            ("N flow samples", d.propose),
+            ("edits, 2N candidates' Q heads, choice", d.edit_and_score),
+            ("chunk read back", d.output),
+        ];
         for (name, ms) in parts {
             print_share(name, ms, d.total(), 2);
         }

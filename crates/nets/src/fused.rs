@@ -319,17 +319,15 @@ impl FusedEncoders {
         self.encoders
     }
 
-    /// Whether `images` can run fused: one `[B, 3, H, W]` per camera, all
-    /// of one shape.
-    pub fn accepts(&self, images: &[Tensor]) -> bool {
+    /// Whether `images` can run fused at all (checked before building one):
+    /// at least one, each `[B, 3, H, W]`, all of one shape. `forward` also
+    /// wants one per camera.
+    pub fn fusable(images: &[Tensor]) -> bool {
         let Some(first) = images.first() else {
             return false;
         };
         let shape = first.size();
-        images.len() == self.cameras
-            && shape.len() == 4
-            && shape[1] == 3
-            && images.iter().all(|i| i.size() == shape)
+        shape.len() == 4 && shape[1] == 3 && images.iter().all(|i| i.size() == shape)
     }
 
     /// `images`: one `[B, 3, H, W]` per camera, all of one shape, `proprio
@@ -337,7 +335,7 @@ impl FusedEncoders {
     /// [`ObsEncoder::forward`] would give them (in the order `new` took
     /// the encoders).
     pub fn forward(&self, images: &[Tensor], proprio: &Tensor) -> Result<Vec<Tensor>> {
-        if !self.accepts(images) {
+        if images.len() != self.cameras || !Self::fusable(images) {
             return Err(NetsError::Shape {
                 what: "FusedEncoders images".into(),
                 expected: format!("{} tensors [B, 3, H, W] of one shape", self.cameras),
@@ -482,7 +480,7 @@ mod tests {
             Tensor::rand([1, 3, 32, 32], opts),
             Tensor::rand([1, 3, 16, 16], opts),
         ];
-        assert!(!fused.accepts(&mixed));
+        assert!(!FusedEncoders::fusable(&mixed));
         let err = fused
             .forward(&mixed, &Tensor::zeros([1, 5], opts))
             .unwrap_err();
@@ -491,8 +489,8 @@ mod tests {
             Tensor::rand([1, 3, 32, 32], opts),
             Tensor::rand([2, 3, 32, 32], opts),
         ];
-        assert!(!fused.accepts(&batches));
-        assert!(!fused.accepts(&[]));
+        assert!(!FusedEncoders::fusable(&batches));
+        assert!(!FusedEncoders::fusable(&[]));
         let p4 =
             ObsEncoder::new(vs.root() / "d", &["side", "wrist"], 4, &Default::default()).unwrap();
         let err = FusedEncoders::new(&[&a, &p4]).unwrap_err().to_string();
@@ -501,7 +499,11 @@ mod tests {
             Tensor::rand([1, 3, 32, 32], opts),
             Tensor::rand([1, 3, 32, 32], opts),
         ];
-        assert!(fused.accepts(&same));
+        assert!(FusedEncoders::fusable(&same));
+        let err = fused
+            .forward(&same[..1], &Tensor::zeros([1, 5], opts))
+            .unwrap_err();
+        assert!(err.to_string().contains("2 tensors"), "{err}");
         let err = fused
             .forward(&same, &Tensor::zeros([1, 4], opts))
             .unwrap_err();

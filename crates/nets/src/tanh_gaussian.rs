@@ -168,11 +168,7 @@ impl TanhGaussian {
     /// reparameterised draw. Actions `[B, D]`, log-probs `[B]`.
     pub fn sample(&self, x: &Tensor, deterministic: bool) -> Result<TanhSample> {
         let GaussianParams { mean, log_std } = self.params(x)?;
-        let z = if deterministic {
-            mean.shallow_clone()
-        } else {
-            &mean + log_std.exp() * mean.randn_like()
-        };
+        let z = pre_tanh(&mean, &log_std, deterministic);
         let log_prob = tanh_gaussian_log_prob(&z, &mean, &log_std)?;
         Ok(TanhSample {
             action: z.tanh(),
@@ -184,10 +180,15 @@ impl TanhGaussian {
     /// libtorch's generator), without its log-prob: what acting needs.
     pub fn sample_action(&self, x: &Tensor, deterministic: bool) -> Result<Tensor> {
         let GaussianParams { mean, log_std } = self.params(x)?;
-        Ok(if deterministic {
-            mean.tanh()
-        } else {
-            (&mean + log_std.exp() * mean.randn_like()).tanh()
-        })
+        Ok(pre_tanh(&mean, &log_std, deterministic).tanh())
+    }
+}
+
+/// The pre-tanh draw: the mean where `deterministic`, else reparameterised.
+fn pre_tanh(mean: &Tensor, log_std: &Tensor, deterministic: bool) -> Tensor {
+    if deterministic {
+        mean.shallow_clone()
+    } else {
+        mean + log_std.exp() * mean.randn_like()
     }
 }

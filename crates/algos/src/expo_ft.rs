@@ -636,8 +636,14 @@ pub struct RoundTimings {
     pub assembly: f64,
     /// Image augmentation of `s` and `s'` (critic and base batches).
     pub augment: f64,
-    /// The TD target: encoder on `s'`, N base samples, edits, scoring.
-    pub td_target: f64,
+    /// The TD target's image encoders on `s'` (the critic's and the
+    /// flow base's; pi0.5 encodes inside its proposals).
+    pub td_encoders: f64,
+    /// The TD target's N base samples per next state.
+    pub td_propose: f64,
+    /// The TD target's edits, candidates scored by the choosing pair, the
+    /// winner valued by the other pair, `y` formed.
+    pub td_score: f64,
     /// The critic's forward: encoder on `s`, Q heads, loss.
     pub critic_forward: f64,
     pub critic_backward: f64,
@@ -650,10 +656,15 @@ pub struct RoundTimings {
 }
 
 impl RoundTimings {
+    /// The whole TD target: encoders on `s'`, proposals, edits and scoring.
+    pub fn td_target(&self) -> f64 {
+        self.td_encoders + self.td_propose + self.td_score
+    }
+
     pub fn total(&self) -> f64 {
         self.assembly
             + self.augment
-            + self.td_target
+            + self.td_target()
             + self.critic_forward
             + self.critic_backward
             + self.critic_optimiser
@@ -900,18 +911,32 @@ impl ExpoFt {
         next: &ObsTensors,
         choose: &Tensor,
         value: &Tensor,
+        timings: &mut RoundTimings,
     ) -> Result<(Tensor, f64), AgentError> {
         let n = self.cfg.num_samples as i64;
         let (c, a) = (self.cfg.replan, self.layout.action_dim);
         tch::no_grad(|| {
+            let t = std::time::Instant::now();
             let features = self.critic.features(next)?;
-            let base = self.base.propose(next, n, c, self.cfg.flow_steps, a)?;
+            let base_features = match self.base.encoder() {
+                Some(e) => Some(e.forward(&next.images, &next.proprio)?),
+                None => None,
+            };
+            timings.td_encoders += ms_since(t);
+            let t = std::time::Instant::now();
+            let base =
+                self.base
+                    .propose_encoded(next, base_features, n, c, self.cfg.flow_steps, a)?;
+            timings.td_propose += ms_since(t);
+            let t = std::time::Instant::now();
             let choice = self.nets().otf(&features, &base, choose)?;
             let v = q_members(&self.critic_target, &features, &choice.chunk, value)?
                 .min_dim(0, false)
                 .0;
             let y = td_target(&batch.reward, &batch.discount, &batch.done, &v);
-            Ok((y, choice.edited.mean(Kind::Float).double_value(&[])))
+            let edited = choice.edited.mean(Kind::Float).double_value(&[]);
+            timings.td_score += ms_since(t);
+            Ok((y, edited))
         })
     }
 
@@ -937,8 +962,9 @@ impl ExpoFt {
         };
         let (choose, value) = (to_tensor(choose)?, to_tensor(value)?);
         let batch = batch.to_device(self.device);
+        let mut timings = RoundTimings::default();
         Ok(self
-            .td_target_of(&batch, &batch.next_obs, &choose, &value)?
+            .td_target_of(&batch, &batch.next_obs, &choose, &value, &mut timings)?
             .0)
     }
 
@@ -949,11 +975,12 @@ impl ExpoFt {
         let obs = batch.obs.augmented(&self.cfg.augment);
         let next = batch.next_obs.augmented(&self.cfg.augment);
         self.timings.augment += ms_since(t);
-        let t = std::time::Instant::now();
         let choose = target_members(&mut self.rng, &self.cfg, self.device);
         let value = target_members(&mut self.rng, &self.cfg, self.device);
-        let (target, edited_share) = self.td_target_of(batch, &next, &choose, &value)?;
-        self.timings.td_target += ms_since(t);
+        let mut timings = std::mem::take(&mut self.timings);
+        let target = self.td_target_of(batch, &next, &choose, &value, &mut timings);
+        self.timings = timings;
+        let (target, edited_share) = target?;
         let t = std::time::Instant::now();
         let features = self.critic.features(&obs)?;
         let q = q_values(&self.critic.q, &features, &batch.actions)?;

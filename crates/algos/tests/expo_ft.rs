@@ -428,7 +428,9 @@ fn a_round_accounts_for_its_wall_time_part_by_part() {
     for (name, ms) in [
         ("assembly", t.assembly),
         ("augment", t.augment),
-        ("td_target", t.td_target),
+        ("td_encoders", t.td_encoders),
+        ("td_propose", t.td_propose),
+        ("td_score", t.td_score),
         ("critic_forward", t.critic_forward),
         ("critic_backward", t.critic_backward),
         ("critic_optimiser", t.critic_optimiser),

@@ -351,9 +351,11 @@ fn bench_learner(args: &BenchArgs) -> Result<()> {
     for (name, ms) in [
         ("batch assembly", p.assembly),
         ("augmentation", p.augment),
+        ("TD target: encoders on s'", p.td_encoders),
+        ("TD target: N base samples", p.td_propose),
         (
-            "TD target (encoder s', N base samples, edits, scoring)",
-            p.td_target,
+            "TD target: edits, 2N candidates scored, winner valued",
+            p.td_score,
         ),
         (
             "critic forward (encoder s, Q heads, loss)",

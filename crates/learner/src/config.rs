@@ -505,6 +505,18 @@ mod tests {
             expo_sim::Trigger::StallOrOffCourse
         );
         assert_eq!(default.human.trigger, expo_sim::Trigger::Stall);
+        let both = preset_differing_only_in(
+            include_str!("../../../configs/ablations/human-off-course-base-demos.toml"),
+            |c, d| {
+                c.human.watch = d.human.watch;
+                c.human.trigger = d.human.trigger;
+                c.agent.base_data = d.agent.base_data;
+            },
+        );
+        assert_eq!(
+            (both.human.trigger, both.agent.base_data),
+            (expo_sim::Trigger::StallOrOffCourse, BaseData::DemosAndHuman)
+        );
     }
 
     #[test]

@@ -114,6 +114,32 @@ pub fn ranges(panel: &Panel) -> ((f64, f64), (f64, f64)) {
     ((x_lo, x_hi), (y_lo, y_hi))
 }
 
+/// Height of one more legend row.
+const LEGEND_ROW_H: u32 = 20;
+
+/// The header's height with `rows` legend rows.
+fn header_height(rows: usize) -> u32 {
+    HEADER_H + LEGEND_ROW_H * rows.saturating_sub(1) as u32
+}
+
+/// Where each legend item goes, `(x, row)`, for names `widths` pixels wide,
+/// in a header `room` pixels wide: left to right, a new row for an item
+/// that would run past the room (an item wider than the room gets a row of
+/// its own).
+fn legend_places(widths: &[u32], room: u32) -> Vec<(i32, usize)> {
+    let mut places = Vec::with_capacity(widths.len());
+    let (mut x, mut row) = (14i32, 0usize);
+    for &w in widths {
+        let item = 28 + w as i32;
+        if x > 14 && x + item > room as i32 {
+            (x, row) = (14, row + 1);
+        }
+        places.push((x, row));
+        x += item + 22;
+    }
+    places
+}
+
 /// The largest title font size from 20 down to 11 at which `title` is at
 /// most `room` pixels wide (by `width(text, size)`); 11 if none is.
 fn title_font_size(title: &str, room: u32, width: impl Fn(&str, f64) -> u32) -> f64 {
@@ -133,9 +159,18 @@ fn draw_panel<DB: DrawingBackend>(
     panel: &Panel,
 ) -> Result<(), String> {
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| format!("{e:?}");
-    let (header, body) = area.split_vertically(HEADER_H);
+    // The legend: (swatch, name) items under the title, in as many rows as
+    // the panel's width needs (the header grows by a row for each).
+    let legend = (FONT, 15).into_font().color(&RGBColor(40, 40, 40));
+    let mut widths = Vec::with_capacity(panel.series.len());
+    for s in &panel.series {
+        widths.push(area.estimate_text_size(&s.name, &legend).map_err(err)?.0);
+    }
+    let room = area.dim_in_pixel().0.saturating_sub(20);
+    let places = legend_places(&widths, room);
+    let rows = places.iter().map(|&(_, row)| row + 1).max().unwrap_or(1);
+    let (header, body) = area.split_vertically(header_height(rows));
     // A long title shrinks to fit its panel (it would run into the next one).
-    let room = header.dim_in_pixel().0.saturating_sub(20);
     let size = title_font_size(&panel.title, room, |text, size| {
         header
             .estimate_text_size(text, &(FONT, size).into_font().color(&BLACK))
@@ -146,27 +181,23 @@ fn draw_panel<DB: DrawingBackend>(
     header
         .draw(&Text::new(panel.title.clone(), (14, 6), title))
         .map_err(err)?;
-    // The legend: a row of (swatch, name) under the title.
-    let legend = (FONT, 15).into_font().color(&RGBColor(40, 40, 40));
-    let mut x = 14i32;
-    for s in &panel.series {
+    for (s, &(x, row)) in panel.series.iter().zip(&places) {
         let color = rgb(s.color);
+        let y = 39 + LEGEND_ROW_H as i32 * row as i32;
         header
             .draw(&PathElement::new(
-                vec![(x, 39), (x + 22, 39)],
+                vec![(x, y), (x + 22, y)],
                 color.stroke_width(3),
             ))
             .map_err(err)?;
         if s.markers {
             header
-                .draw(&Circle::new((x + 11, 39), 3, color.filled()))
+                .draw(&Circle::new((x + 11, y), 3, color.filled()))
                 .map_err(err)?;
         }
         header
-            .draw(&Text::new(s.name.clone(), (x + 28, 31), legend.clone()))
+            .draw(&Text::new(s.name.clone(), (x + 28, y - 8), legend.clone()))
             .map_err(err)?;
-        let (w, _) = header.estimate_text_size(&s.name, &legend).map_err(err)?;
-        x += 28 + w as i32 + 22;
     }
     let ((x_lo, x_hi), (y_lo, y_hi)) = ranges(panel);
     let mut chart = ChartBuilder::on(&body)
@@ -271,6 +302,23 @@ mod tests {
         assert_eq!(size, 14.0);
         assert!(width(&long, size) <= 500 && width(&long, size + 1.0) > 500);
         assert_eq!(title_font_size(&"x".repeat(500), 500, width), 11.0);
+    }
+
+    /// Legend items that fit stay in one row; the one that would run past
+    /// the panel starts the next row at the left, and the header grows.
+    #[test]
+    fn a_legend_too_wide_for_its_panel_wraps_into_rows() {
+        // Items take 28 + w, then 22 of gap: 14 + 150 + 22 = 186 for the
+        // second, 358 for the third, which at 150 more runs past 500.
+        assert_eq!(
+            legend_places(&[122, 122, 122, 122], 500),
+            vec![(14, 0), (186, 0), (14, 1), (186, 1)]
+        );
+        assert_eq!(legend_places(&[50, 50], 500), vec![(14, 0), (114, 0)]);
+        // An item wider than the room still gets a row of its own.
+        assert_eq!(legend_places(&[900, 10], 500), vec![(14, 0), (14, 1)]);
+        assert_eq!(header_height(1), HEADER_H);
+        assert_eq!(header_height(2), HEADER_H + LEGEND_ROW_H);
     }
 
     #[test]

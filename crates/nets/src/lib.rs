@@ -76,8 +76,13 @@ pub fn images_to_tensor(images: &[&Image], device: Device) -> Result<Tensor, Spe
         bytes.extend_from_slice(&image.data);
     }
     let hwc = Tensor::from_slice(&bytes).view([images.len() as i64, h as i64, w as i64, 3]);
+    // Contiguous NCHW, not the permuted (channels-last) strides: libtorch
+    // follows an input's memory format through every convolution and
+    // GroupNorm after it, and its channels-last GroupNorm is up to 60x
+    // slower at batch 1 (docs/results.md).
     Ok(hwc
         .permute([0, 3, 1, 2])
+        .contiguous()
         .to_kind(Kind::Float)
         .to_device(device)
         / 255.0)
@@ -150,6 +155,10 @@ mod tests {
         assert_eq!(t.double_value(&[1, 0, 0, 1]), 1.0);
         assert!((t.double_value(&[0, 2, 0, 1]) - 0.2).abs() < 1e-6);
         assert_eq!(t.double_value(&[0, 0, 1, 1]), 0.0);
+        // Laid out as NCHW (the permuted HWC strides would send every
+        // convolution and GroupNorm after it down the channels-last path).
+        assert!(t.is_contiguous(), "strides {:?}", t.stride());
+        assert_eq!(t.stride(), vec![12, 4, 2, 1]);
     }
 
     #[test]

@@ -161,7 +161,7 @@ impl EnsembleMlp {
     /// at `J/E` of the cost of [`EnsembleMlp::forward`].
     pub fn forward_members(&self, x: &Tensor, members: &Tensor) -> Result<Tensor> {
         let d = self.in_dim;
-        let [b, dd] = x.size()[..] else {
+        let [_, dd] = x.size()[..] else {
             return Err(NetsError::Shape {
                 what: "EnsembleMlp::forward_members input".into(),
                 expected: format!("[B, {d}]"),
@@ -194,9 +194,29 @@ impl EnsembleMlp {
                 reason: format!("must be int64 indices in 0..{}", self.members),
             });
         }
-        let members = members.to_device(x.device());
-        let x = x.unsqueeze(0).expand([j, b, d], false);
-        Ok(self.run(x, |t| t.index_select(0, &members)))
+        // Member by member on views of their weights: gathering the chosen
+        // members' weights (`index_select`) copied ~0.7 MB per member of
+        // the default critic at every call, more than a batch-1 decision's
+        // whole scoring computes.
+        let members = Vec::<i64>::try_from(&members.to_device(tch::Device::Cpu))?;
+        let rows: Vec<Tensor> = members.iter().map(|&m| self.run_member(x, m)).collect();
+        Ok(Tensor::stack(&rows, 0))
+    }
+
+    /// Member `m`'s layers on `x: [B, in]` -> `[B, out]`, reading views of
+    /// its weights (no copy).
+    fn run_member(&self, x: &Tensor, m: i64) -> Tensor {
+        let mut h = x.shallow_clone();
+        for layer in &self.hidden {
+            h = layer.bias.get(m).addmm(&h, &layer.weight.get(m));
+            if let Some((w, b)) = &layer.norm {
+                let width = h.size()[1];
+                let normed = h.layer_norm([width], None::<Tensor>, None, LAYER_NORM_EPS, true);
+                h = normed * w.get(m) + b.get(m);
+            }
+            h = self.activation.apply(&h);
+        }
+        self.out.bias.get(m).addmm(&h, &self.out.weight.get(m))
     }
 
     /// The layers on `x: [E', B, in]`, each parameter passed through `sel`

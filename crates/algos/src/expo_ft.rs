@@ -512,6 +512,15 @@ impl Base {
         Ok(chunks.narrow(1, 0, c as i64 * a))
     }
 
+    /// The flow policy's features of `obs` (its encoder's; pi0.5 encodes
+    /// inside [`Base::propose_encoded`]: `None`).
+    fn encode(&self, obs: &ObsTensors) -> Result<Option<Tensor>, AgentError> {
+        Ok(match self.encoder() {
+            Some(e) => Some(e.forward(&obs.images, &obs.proprio)?),
+            None => None,
+        })
+    }
+
     /// The flow policy's observation encoder (pi0.5 has none of this kind).
     fn encoder(&self) -> Option<&ObsEncoder> {
         match self {
@@ -918,10 +927,7 @@ impl ExpoFt {
         tch::no_grad(|| {
             let t = std::time::Instant::now();
             let features = self.critic.features(next)?;
-            let base_features = match self.base.encoder() {
-                Some(e) => Some(e.forward(&next.images, &next.proprio)?),
-                None => None,
-            };
+            let base_features = self.base.encode(next)?;
             timings.td_encoders += ms_since(t);
             let t = std::time::Instant::now();
             let base =
@@ -1474,13 +1480,7 @@ impl ActingNets<'_> {
                         .expect("FusedEncoders holds at least one encoder");
                     (encoded.pop(), critic)
                 }
-                None => {
-                    let base = match self.base.encoder() {
-                        Some(e) => Some(e.forward(&t.images, &t.proprio)?),
-                        None => None,
-                    };
-                    (base, self.critic.features(&t)?)
-                }
+                None => (self.base.encode(&t)?, self.critic.features(&t)?),
             };
             timings.encoders = ms_since(t0);
             let t0 = std::time::Instant::now();

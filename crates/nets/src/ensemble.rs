@@ -152,7 +152,7 @@ impl EnsembleMlp {
             }
         };
         check::kind_device("EnsembleMlp input", &x, &self.out.weight)?;
-        Ok(self.run(x, |t| t.shallow_clone()))
+        Ok(self.run(x))
     }
 
     /// Only the members listed in `members` (`[J]` int64 indices), on a
@@ -176,18 +176,18 @@ impl EnsembleMlp {
             });
         }
         check::kind_device("EnsembleMlp::forward_members input", x, &self.out.weight)?;
-        let [j] = members.size()[..] else {
+        let [_] = members.size()[..] else {
             return Err(NetsError::Shape {
                 what: "EnsembleMlp::forward_members members".into(),
                 expected: "[J]".into(),
                 got: members.size(),
             });
         };
-        let valid = members.kind() == tch::Kind::Int64
-            && j >= 1
-            && members.min().int64_value(&[]) >= 0
-            && members.max().int64_value(&[]) < self.members;
-        if !valid {
+        let indices = match members.kind() {
+            tch::Kind::Int64 => Vec::<i64>::try_from(&members.to_device(tch::Device::Cpu))?,
+            _ => Vec::new(),
+        };
+        if indices.is_empty() || indices.iter().any(|m| !(0..self.members).contains(m)) {
             return Err(NetsError::Config {
                 component: "EnsembleMlp::forward_members",
                 field: "members",
@@ -198,8 +198,7 @@ impl EnsembleMlp {
         // members' weights (`index_select`) copied ~0.7 MB per member of
         // the default critic at every call, more than a batch-1 decision's
         // whole scoring computes.
-        let members = Vec::<i64>::try_from(&members.to_device(tch::Device::Cpu))?;
-        let rows: Vec<Tensor> = members.iter().map(|&m| self.run_member(x, m)).collect();
+        let rows: Vec<Tensor> = indices.iter().map(|&m| self.run_member(x, m)).collect();
         Ok(Tensor::stack(&rows, 0))
     }
 
@@ -219,19 +218,18 @@ impl EnsembleMlp {
         self.out.bias.get(m).addmm(&h, &self.out.weight.get(m))
     }
 
-    /// The layers on `x: [E', B, in]`, each parameter passed through `sel`
-    /// (identity, or a selection of members).
-    fn run(&self, x: Tensor, sel: impl Fn(&Tensor) -> Tensor) -> Tensor {
+    /// Every member's layers on `x: [E, B, in]`.
+    fn run(&self, x: Tensor) -> Tensor {
         let mut h = x;
         for layer in &self.hidden {
-            h = sel(&layer.bias).baddbmm(&h, &sel(&layer.weight), 1.0, 1.0);
+            h = layer.bias.baddbmm(&h, &layer.weight, 1.0, 1.0);
             if let Some((w, b)) = &layer.norm {
                 let width = h.size()[2];
                 let normed = h.layer_norm([width], None::<Tensor>, None, LAYER_NORM_EPS, true);
-                h = normed * sel(w) + sel(b);
+                h = normed * w + b;
             }
             h = self.activation.apply(&h);
         }
-        sel(&self.out.bias).baddbmm(&h, &sel(&self.out.weight), 1.0, 1.0)
+        self.out.bias.baddbmm(&h, &self.out.weight, 1.0, 1.0)
     }
 }

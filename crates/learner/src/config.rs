@@ -581,6 +581,51 @@ mod tests {
         assert!(err.contains("[insert] and [pool_shot]"), "{err}");
     }
 
+    /// The pool-shot and insert ablations differ from their task's preset
+    /// (not the cube-pick default) in their one setting each.
+    #[test]
+    fn the_task_ablations_differ_from_their_tasks_preset_in_their_one_setting() {
+        let preset =
+            TrainConfig::from_toml(include_str!("../../../configs/train-pool-shot.toml")).unwrap();
+        let clock = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/pool-shot-clock.toml"
+        ))
+        .unwrap();
+        let pool = clock.pool_shot.as_ref().expect("a [pool_shot] task");
+        assert!(pool.clock && !preset.pool_shot.as_ref().is_some_and(|p| p.clock));
+        assert_eq!(clock.agent.timeout, expo_replay::Timeout::Terminal);
+        let mut back = clock.clone();
+        back.pool_shot = preset.pool_shot.clone();
+        back.agent.timeout = preset.agent.timeout;
+        assert_eq!(back, preset);
+        let min10 = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/pool-shot-min10.toml"
+        ))
+        .unwrap();
+        assert_eq!(
+            (min10.agent.target_subsample, preset.agent.target_subsample),
+            (10, 2)
+        );
+        assert_eq!(
+            min10.agent.target_subsample as i64,
+            min10.agent.critic.members
+        );
+        let mut back = min10.clone();
+        back.agent.target_subsample = preset.agent.target_subsample;
+        assert_eq!(back, preset);
+        let insert =
+            TrainConfig::from_toml(include_str!("../../../configs/train-insert.toml")).unwrap();
+        let clock =
+            TrainConfig::from_toml(include_str!("../../../configs/ablations/insert-clock.toml"))
+                .unwrap();
+        assert!(clock.insert.as_ref().is_some_and(|i| i.clock));
+        assert!(!insert.insert.as_ref().is_some_and(|i| i.clock));
+        let mut back = clock.clone();
+        back.insert = insert.insert.clone();
+        back.agent.timeout = insert.agent.timeout;
+        assert_eq!(back, insert);
+    }
+
     #[test]
     fn the_replan_8_preset_differs_from_the_default_in_replan_only() {
         let default = TrainConfig::default();

@@ -198,6 +198,22 @@ pub fn side_and_wrist(size: u32) -> Result<Vec<CameraSpec>, SpecError> {
     ])
 }
 
+/// The proprio names of a task, with `clock` appended where the task's
+/// config asks for the episode clock (insert, pool-shot: `clock = true`).
+pub fn proprio_names(names: &[&str], clock: bool) -> Vec<String> {
+    let mut out: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+    if clock {
+        out.push("clock".to_string());
+    }
+    out
+}
+
+/// The episode clock as a proprio entry: `ticks / time_limit`, 0 at reset
+/// and 1 at the step that reaches the limit.
+pub fn clock(ticks: u32, time_limit: u32) -> f32 {
+    ticks as f32 / time_limit.max(1) as f32
+}
+
 /// A side camera must be finite, look somewhere other than straight down
 /// or up (z is its up), and have a field of view in 5..=120 degrees.
 pub fn validate_side_camera(cam: &SideCamera) -> Result<(), ConfigError> {

@@ -84,6 +84,10 @@ pub struct InsertConfig {
     /// Yaw rate at action 1.0, rad/s.
     pub max_yaw_rate: f32,
     pub side_camera: SideCamera,
+    /// Append the episode clock, `ticks / time_limit`, to the proprio as a
+    /// fifth entry named `clock` (as pool-shot's `clock`: without it a peg
+    /// resting on the block's top is the same state at every tick).
+    pub clock: bool,
 }
 
 impl Default for InsertConfig {
@@ -108,6 +112,7 @@ impl Default for InsertConfig {
             max_speed: 0.15,
             max_yaw_rate: 1.5,
             side_camera: SideCamera::default(),
+            clock: false,
         }
     }
 }
@@ -229,12 +234,12 @@ impl Insert {
         } else {
             Vec::new()
         };
+        let proprio_names =
+            crate::config::proprio_names(&["tip_x", "tip_y", "tip_z", "yaw"], cfg.clock);
         let obs_spec = ObservationSpec {
             cameras,
-            proprio_dim: 4,
-            proprio_names: ["tip_x", "tip_y", "tip_z", "yaw"]
-                .map(String::from)
-                .to_vec(),
+            proprio_dim: proprio_names.len(),
+            proprio_names,
         };
         let action_spec = ActionSpec::symmetric_unit(&["vx", "vy", "vz", "yaw_rate"]);
         let state = InsertState {
@@ -391,10 +396,11 @@ impl Insert {
             cameras.insert("side".to_string(), side);
             cameras.insert("wrist".to_string(), wrist);
         }
-        Observation {
-            cameras,
-            proprio: vec![s.tip.x, s.tip.y, s.tip.z, s.yaw],
+        let mut proprio = vec![s.tip.x, s.tip.y, s.tip.z, s.yaw];
+        if self.cfg.clock {
+            proprio.push(crate::config::clock(self.ticks, self.cfg.time_limit));
         }
+        Observation { cameras, proprio }
     }
 
     /// The scene as drawn: the block as four walls around the hole, the peg,

@@ -88,6 +88,14 @@ pub struct PoolShotConfig {
     /// Yaw rate at action 1.0, rad/s.
     pub max_yaw_rate: f32,
     pub side_camera: SideCamera,
+    /// Append the episode clock, `ticks / time_limit` (0 at reset, 1 at the
+    /// limit), to the proprio as a fourth entry named `clock`. Without it a
+    /// cue resting behind the white ball looks the same at every tick, so a
+    /// critic whose target is biased upwards can value waiting above the
+    /// stroke (waiting's value is then its own discounted maximum); with the
+    /// clock and `agent.timeout = "terminal"` a wait runs out of value as
+    /// the limit nears (configs/ablations/pool-shot-clock.toml).
+    pub clock: bool,
 }
 
 impl Default for PoolShotConfig {
@@ -113,6 +121,7 @@ impl Default for PoolShotConfig {
             max_speed: 0.35,
             max_yaw_rate: 1.5,
             side_camera: SideCamera::default(),
+            clock: false,
         }
     }
 }
@@ -271,10 +280,11 @@ impl PoolShot {
         } else {
             Vec::new()
         };
+        let proprio_names = crate::config::proprio_names(&["grip_x", "grip_y", "yaw"], cfg.clock);
         let obs_spec = ObservationSpec {
             cameras,
-            proprio_dim: 3,
-            proprio_names: ["grip_x", "grip_y", "yaw"].map(String::from).to_vec(),
+            proprio_dim: proprio_names.len(),
+            proprio_names,
         };
         let action_spec = ActionSpec::symmetric_unit(&["vx", "vy", "yaw_rate"]);
         let r = cfg.ball_radius;
@@ -410,10 +420,11 @@ impl PoolShot {
             cameras.insert("side".to_string(), side);
             cameras.insert("wrist".to_string(), wrist);
         }
-        Observation {
-            cameras,
-            proprio: vec![s.grip.x, s.grip.y, s.yaw],
+        let mut proprio = vec![s.grip.x, s.grip.y, s.yaw];
+        if self.cfg.clock {
+            proprio.push(crate::config::clock(self.ticks, self.cfg.time_limit));
         }
+        Observation { cameras, proprio }
     }
 
     /// The scene as drawn: cushions, pocket, balls, the cue and the gripper

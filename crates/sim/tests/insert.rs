@@ -258,3 +258,35 @@ fn bad_configs_are_refused_with_the_field_named() {
         assert!(err.contains(field), "{field}: {err}");
     }
 }
+
+/// `clock = true` adds `ticks / time_limit` as a fifth proprio entry (0 at
+/// reset, 1 at the truncating step); without it the proprio is the tip's
+/// four entries.
+#[test]
+fn the_clock_counts_ticks_up_to_the_time_limit() {
+    assert_eq!(env().observation_spec().proprio_dim, 4);
+    let mut env = Insert::new(InsertConfig {
+        render: false,
+        clock: true,
+        time_limit: 4,
+        ..InsertConfig::default()
+    })
+    .unwrap();
+    assert_eq!(env.observation_spec().proprio_dim, 5);
+    assert_eq!(
+        env.observation_spec()
+            .proprio_names
+            .last()
+            .map(String::as_str),
+        Some("clock")
+    );
+    assert_eq!(env.reset(2).unwrap().proprio[4], 0.0);
+    for tick in 1..=4u32 {
+        // Holding still above the block never inserts, so only the limit ends it.
+        let tr = env.step(&Action::new(vec![0.0; 4])).unwrap();
+        assert!((tr.observation.proprio[4] - tick as f32 / 4.0).abs() < 1e-6);
+        assert_eq!(tr.truncated, tick == 4, "tick {tick}");
+    }
+    env.reset(2).unwrap();
+    assert_eq!(env.observe().proprio[4], 0.0, "a reset restarts the clock");
+}

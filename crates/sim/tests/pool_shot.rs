@@ -200,3 +200,33 @@ fn seeded_resets_repeat_and_put_the_black_ball_on_its_line() {
         - seen.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > c.black_line_half, "starts vary: {seen:?}");
 }
+
+/// `clock = true` adds `ticks / time_limit` as a fourth proprio entry: 0 at
+/// reset, one step of 1/limit per tick, 1 at the truncating step. Without
+/// it the proprio stays the three grip entries.
+#[test]
+fn the_clock_counts_ticks_up_to_the_time_limit() {
+    let plain = env();
+    assert_eq!(plain.observation_spec().proprio_dim, 3);
+    let mut env = PoolShot::new(PoolShotConfig {
+        render: false,
+        clock: true,
+        time_limit: 5,
+        ..PoolShotConfig::default()
+    })
+    .unwrap();
+    let spec = env.observation_spec().clone();
+    assert_eq!(spec.proprio_dim, 4);
+    assert_eq!(spec.proprio_names.last().map(String::as_str), Some("clock"));
+    let obs = env.reset(3).unwrap();
+    assert_eq!(obs.proprio.len(), 4);
+    assert_eq!(obs.proprio[3], 0.0);
+    for tick in 1..=5u32 {
+        // Standing still never takes the shot, so only the limit ends it.
+        let tr = env.step(&act(0.0, 0.0, 0.0)).unwrap();
+        assert!((tr.observation.proprio[3] - tick as f32 / 5.0).abs() < 1e-6);
+        assert_eq!(tr.truncated, tick == 5, "tick {tick}");
+    }
+    env.reset(3).unwrap();
+    assert_eq!(env.observe().proprio[3], 0.0, "a reset restarts the clock");
+}

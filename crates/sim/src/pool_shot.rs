@@ -94,7 +94,8 @@ pub struct PoolShotConfig {
     /// critic whose target is biased upwards can value waiting above the
     /// stroke (waiting's value is then its own discounted maximum); with the
     /// clock and `agent.timeout = "terminal"` a wait runs out of value as
-    /// the limit nears (configs/ablations/pool-shot-clock.toml).
+    /// the limit nears (configs/ablations/pool-shot-clock.toml). Measured:
+    /// it does not stop the preset's collapse (docs/results.md), so off.
     pub clock: bool,
 }
 

@@ -152,7 +152,7 @@ impl EnsembleMlp {
             }
         };
         check::kind_device("EnsembleMlp input", &x, &self.out.weight)?;
-        Ok(self.run(x))
+        Ok(self.run(x, |t| t.shallow_clone()))
     }
 
     /// Only the members listed in `members` (`[J]` int64 indices), on a
@@ -198,38 +198,27 @@ impl EnsembleMlp {
         // members' weights (`index_select`) copied ~0.7 MB per member of
         // the default critic at every call, more than a batch-1 decision's
         // whole scoring computes.
-        let rows: Vec<Tensor> = indices.iter().map(|&m| self.run_member(x, m)).collect();
-        Ok(Tensor::stack(&rows, 0))
+        let x = x.unsqueeze(0);
+        let rows: Vec<Tensor> = indices
+            .iter()
+            .map(|&m| self.run(x.shallow_clone(), |t| t.narrow(0, m, 1)))
+            .collect();
+        Ok(Tensor::cat(&rows, 0))
     }
 
-    /// Member `m`'s layers on `x: [B, in]` -> `[B, out]`, reading views of
-    /// its weights (no copy).
-    fn run_member(&self, x: &Tensor, m: i64) -> Tensor {
-        let mut h = x.shallow_clone();
-        for layer in &self.hidden {
-            h = layer.bias.get(m).addmm(&h, &layer.weight.get(m));
-            if let Some((w, b)) = &layer.norm {
-                let width = h.size()[1];
-                let normed = h.layer_norm([width], None::<Tensor>, None, LAYER_NORM_EPS, true);
-                h = normed * w.get(m) + b.get(m);
-            }
-            h = self.activation.apply(&h);
-        }
-        self.out.bias.get(m).addmm(&h, &self.out.weight.get(m))
-    }
-
-    /// Every member's layers on `x: [E, B, in]`.
-    fn run(&self, x: Tensor) -> Tensor {
+    /// The layers on `x: [E', B, in]`, each parameter passed through `sel`
+    /// (identity, or a view of one member's slice).
+    fn run(&self, x: Tensor, sel: impl Fn(&Tensor) -> Tensor) -> Tensor {
         let mut h = x;
         for layer in &self.hidden {
-            h = layer.bias.baddbmm(&h, &layer.weight, 1.0, 1.0);
+            h = sel(&layer.bias).baddbmm(&h, &sel(&layer.weight), 1.0, 1.0);
             if let Some((w, b)) = &layer.norm {
                 let width = h.size()[2];
                 let normed = h.layer_norm([width], None::<Tensor>, None, LAYER_NORM_EPS, true);
-                h = normed * w + b;
+                h = normed * sel(w) + sel(b);
             }
             h = self.activation.apply(&h);
         }
-        self.out.bias.baddbmm(&h, &self.out.weight, 1.0, 1.0)
+        sel(&self.out.bias).baddbmm(&h, &sel(&self.out.weight), 1.0, 1.0)
     }
 }

@@ -533,11 +533,14 @@ const GAIN_YAW: f32 = 6.0;
 /// way may drift and still run on.
 const STROKE_ACROSS: f32 = 0.006;
 const STROKE_YAW: f32 = 0.04;
+/// How far behind the set-up point the expert squares up before a stroke
+/// off the line, m.
+const RUN_UP: f32 = 0.04;
 
 impl ScriptedTask for PoolShot {
-    /// Set the cue behind the cue ball on the aiming line, square to it,
-    /// then stroke along the line at the computed speed; once the cue ball
-    /// is struck, stop.
+    /// Off the aiming line, square up on it at the run-up point behind the
+    /// set-up point; on it, stroke along it at the computed speed without
+    /// stopping; once the cue ball is struck, stop.
     fn expert_plan(&self) -> ExpertPlan {
         let s = &self.state;
         let c = &self.cfg;
@@ -560,10 +563,10 @@ impl ScriptedTask for PoolShot {
         let along = err.dot(dir);
         let across = (err - dir * along).length();
         // Square to the line before the stroke; once the stroke is under
-        // way (the grip 4 mm past the set-up point), a looser tolerance
-        // lets it run on through the action noise rather than turn back
-        // with the tip at the ball (a weak nudge ends the shot).
-        let on_line = if along < -0.004 {
+        // way (the grip within the run-up of the set-up point), a looser
+        // tolerance lets it run on through the action noise rather than
+        // turn back with the tip near the ball (a weak nudge ends the shot).
+        let on_line = if along < RUN_UP - 0.004 {
             across < STROKE_ACROSS && yaw_err.abs() < STROKE_YAW
         } else {
             across < 0.005 && yaw_err.abs() < 0.035
@@ -575,8 +578,11 @@ impl ScriptedTask for PoolShot {
                 on_track: false,
             };
         }
-        // Past the set-up point along the line, and on it: the stroke.
-        if on_line && along < 0.002 {
+        // On the line behind the ball: the stroke, at its speed from
+        // wherever it starts (no stop at the set-up point: a stop there and
+        // a step up to the stroke speed is what a small policy blurs into a
+        // slow push that nudges the ball off the line).
+        if on_line {
             let v = (self.stroke_speed() / c.max_speed).min(1.0);
             let side = (err - dir * along) * (GAIN_POS / c.max_speed);
             return ExpertPlan {
@@ -588,9 +594,9 @@ impl ScriptedTask for PoolShot {
                 on_track: true,
             };
         }
-        // Off the line: to a point 4 cm behind the set-up point first (the
-        // tip well clear of the ball), then along the line to it.
-        let err = if on_line { err } else { err - dir * 0.04 };
+        // Off the line: to the run-up point behind the set-up point (the
+        // tip well clear of the ball), square to the line there.
+        let err = err - dir * RUN_UP;
         let speed = |e: f32| (e * GAIN_POS / c.max_speed).clamp(-1.0, 1.0);
         ExpertPlan {
             action: vec![speed(err.x), speed(err.y), yaw_cmd],

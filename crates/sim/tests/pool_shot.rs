@@ -51,6 +51,45 @@ fn the_expert_pockets_the_black_ball_from_at_least_95_of_50_starts() {
     }
 }
 
+/// Within 4 cm of the white ball the expert's cue moves at no less than
+/// half the stroke speed, towards the ball: it strokes from its run-up
+/// rather than stopping at the set-up point and starting again. (The expert
+/// before 2026-12-21 crept the last 2 cm to the set-up point at a few
+/// mm/s, then stepped up to the stroke; the policies imitating it blurred
+/// that into a slow push that nudged the ball off the line. It fails this.)
+#[test]
+fn the_expert_strokes_through_without_stopping_near_the_ball() {
+    use expo_sim::ScriptedTask;
+    let mut env = env();
+    let (r, max_speed) = (env.config().ball_radius, env.config().max_speed);
+    let mut near_ticks = 0;
+    for seed in 0..20 {
+        env.reset(seed).unwrap();
+        for tick in 0..env.config().time_limit {
+            let s = *env.state();
+            if s.shot {
+                break;
+            }
+            let action = env.expert_plan().action;
+            let gap = (s.cue_tip() - s.white).length() - r;
+            if gap < 0.04 {
+                near_ticks += 1;
+                let toward = (Vec3::new(action[0], action[1], 0.0) * max_speed).dot(s.cue_dir());
+                assert!(
+                    toward >= 0.5 * env.stroke_speed(),
+                    "seed {seed} tick {tick}: the cue {:.1} cm from the ball moves at {toward:.3} m/s, \
+                     the stroke's speed is {:.3}",
+                    gap * 100.0,
+                    env.stroke_speed()
+                );
+            }
+            env.step(&Action::new(action)).unwrap();
+        }
+        assert!(env.state().shot, "seed {seed}: the expert took no shot");
+    }
+    assert!(near_ticks >= 20, "only {near_ticks} ticks near the ball");
+}
+
 fn act(vx: f32, vy: f32, yaw: f32) -> Action {
     Action::new(vec![vx, vy, yaw])
 }

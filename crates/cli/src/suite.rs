@@ -91,6 +91,22 @@ pub fn suite(args: &SuiteArgs) -> Result<()> {
                 record.display()
             );
         }
+        // Cells finished here by a suite run without the record (or before
+        // it was given) go into it too, so the record holds them all.
+        let mut recorded = 0;
+        for cell in cells
+            .iter()
+            .filter(|c| c.finished() && !c.recorded_in(record))
+        {
+            cell.save_record(record)?;
+            recorded += 1;
+        }
+        if recorded > 0 {
+            println!(
+                "suite: {recorded} finished cell(s) recorded into {}",
+                record.display()
+            );
+        }
     }
     let todo: VecDeque<&Cell> = cells.iter().filter(|c| !c.finished()).collect();
     println!(

@@ -445,9 +445,12 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         std::fs::read_to_string(record.join("results.csv")).unwrap(),
         csv
     );
-    // A later suite of other cells into the same record: its own report has
-    // its cells, the record's has all four.
+    // A later suite of other cells, run without the record and then given
+    // it: its finished cell goes into the record without running again;
+    // its own report has its cells, the record's has all four.
     let later_out = tmp.path().join("later");
+    let (ok, text) = smoke_suite("insert", "no-interventions", "30", &later_out, None);
+    assert!(ok && text.contains("1 to run"), "{text}");
     let (ok, text) = smoke_suite(
         "insert",
         "no-interventions",
@@ -456,6 +459,8 @@ fn a_smoke_suite_runs_every_cell_once_and_reports_them() {
         Some(&record),
     );
     assert!(ok, "{text}");
+    assert!(text.contains("1 finished cell(s) recorded into"), "{text}");
+    assert!(text.contains("1 finished, 0 to run"), "{text}");
     let later = std::fs::read_to_string(later_out.join("results.csv")).unwrap();
     assert_eq!(later.lines().count(), 2, "{later}");
     let all = std::fs::read_to_string(record.join("results.csv")).unwrap();

@@ -254,6 +254,11 @@ impl Cell {
             .join(format!("s{}", self.seed))
     }
 
+    /// Whether `record` holds this cell finished.
+    pub fn recorded_in(&self, record: &Path) -> bool {
+        self.record_dir(record).join("final-eval.json").is_file()
+    }
+
     /// Copies a finished cell's record files into `record`.
     pub fn save_record(&self, record: &Path) -> Result<(), LearnerError> {
         if !self.finished() {
@@ -269,11 +274,10 @@ impl Cell {
     /// copies the record in (the cell then counts as finished and is not
     /// run again). Returns whether it did.
     pub fn restore_record(&self, record: &Path) -> Result<bool, LearnerError> {
-        let from = self.record_dir(record);
-        if self.finished() || !from.join("final-eval.json").is_file() {
+        if self.finished() || !self.recorded_in(record) {
             return Ok(false);
         }
-        copy_files(&from, &self.dir)?;
+        copy_files(&self.record_dir(record), &self.dir)?;
         Ok(true)
     }
 }
@@ -469,6 +473,12 @@ impl RunCurves {
     /// From `run`'s `evals.jsonl` and `metrics.jsonl`; a missing or
     /// unreadable file is an error naming it.
     pub fn read(run: &Path) -> Result<Self, LearnerError> {
+        Self::read_evals_of(run, None)
+    }
+
+    /// As [`RunCurves::read`], with only the evaluations of `policy` (its
+    /// `policy` field: `sft` for the SFT policy alone) where given.
+    pub fn read_evals_of(run: &Path, policy: Option<&str>) -> Result<Self, LearnerError> {
         let lines = |name: &str| {
             crate::metrics::read_lines(&run.join(name))
                 .map_err(io(format!("read {}", run.join(name).display())))
@@ -476,6 +486,7 @@ impl RunCurves {
         let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(0.0);
         let evals = lines("evals.jsonl")?
             .iter()
+            .filter(|e| policy.is_none_or(|p| e["policy"].as_str() == Some(p)))
             .map(|e| {
                 (
                     num(e, "online_steps") as u64,
@@ -509,7 +520,10 @@ pub fn read_cell(cell: &Cell) -> Result<CellResult, LearnerError> {
         .map_err(io(format!("read {}", cell.final_path().display())))?;
     let final_eval: FinalEval = serde_json::from_str(&text)
         .map_err(|e| LearnerError::Config(format!("{}: {e}", cell.final_path().display())))?;
-    let curves = RunCurves::read(&run)?;
+    // An SFT cell is the SFT policy alone: its run's evaluation of the
+    // EXPO-FT acting rule (the untrained critic choosing) is not the cell's.
+    let policy = (cell.method == Method::Sft).then_some("sft");
+    let curves = RunCurves::read_evals_of(&run, policy)?;
     let cfg = cell.config(None, false)?;
     let control_hz = match (&cfg.insert, &cfg.pool_shot) {
         (Some(i), _) => f64::from(i.control_hz),
@@ -1014,6 +1028,17 @@ mod tests {
         );
         let ca = RunCurves::read(&a).unwrap();
         assert_eq!(ca.evals, vec![(0, 15, 30), (1000, 30, 30)]);
+        let sft = write(
+            "sft",
+            "{\"online_steps\":0,\"successes\":19,\"trials\":30,\"policy\":\"sft\"}\n\
+             {\"online_steps\":0,\"successes\":11,\"trials\":30,\"policy\":\"expo-ft\"}\n",
+            "",
+        );
+        assert_eq!(RunCurves::read(&sft).unwrap().evals.len(), 2);
+        assert_eq!(
+            RunCurves::read_evals_of(&sft, Some("sft")).unwrap().evals,
+            vec![(0, 19, 30)]
+        );
         assert_eq!(ca.episodes, vec![(100, 0.5), (180, 0.0)]);
         assert_eq!(ca.human_steps, 50.0);
         let cb = RunCurves::read(&b).unwrap();

@@ -18,7 +18,7 @@ use expo_nets::{
     TanhGaussianConfig, Temperature, TemperatureConfig,
 };
 use expo_pi05::policy::{Pi05Policy, Pi05PolicyConfig};
-use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom, Timeout};
+use expo_replay::{ChunkSpec, ChunkTransition, SampleFrom, Takeover, Timeout};
 use rand::seq::index::sample as sample_indices;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -83,6 +83,12 @@ pub struct ExpoFtConfig {
     /// (from the episode's final observation) or `terminal` (the authors'
     /// masks: the return stops there). See [`Timeout`].
     pub timeout: Timeout,
+    /// What a human taking over inside a chunk the policy began means to
+    /// its TD target: `bootstrap` (the paper's: the executed chunk's return
+    /// runs on past the takeover) or `terminal` (it stops there, worth
+    /// nothing: a state the person must rescue is a failure of the
+    /// policy's). See [`Takeover`].
+    pub takeover: Takeover,
     /// Critic minibatches per update round.
     pub utd: usize,
     pub batch_size: usize,
@@ -157,6 +163,7 @@ impl Default for ExpoFtConfig {
             gamma: 0.99,
             n_step: 1,
             timeout: Timeout::Bootstrap,
+            takeover: Takeover::Bootstrap,
             utd: 20,
             batch_size: 64,
             lr: 3e-4,
@@ -264,6 +271,7 @@ impl ExpoFtConfig {
             gamma: self.gamma as f32,
             n_step: self.n_step,
             timeout: self.timeout,
+            takeover: self.takeover,
         }
     }
 }

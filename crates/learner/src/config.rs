@@ -613,6 +613,24 @@ mod tests {
         let mut back = min10.clone();
         back.agent.target_subsample = preset.agent.target_subsample;
         assert_eq!(back, preset);
+        let takeover = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/pool-shot-takeover-terminal.toml"
+        ))
+        .unwrap();
+        assert_eq!(
+            (takeover.agent.takeover, preset.agent.takeover),
+            (
+                expo_replay::Takeover::Terminal,
+                expo_replay::Takeover::Bootstrap
+            )
+        );
+        assert_eq!(
+            takeover.agent.chunk_spec().takeover,
+            takeover.agent.takeover
+        );
+        let mut back = takeover.clone();
+        back.agent.takeover = preset.agent.takeover;
+        assert_eq!(back, preset);
         let insert =
             TrainConfig::from_toml(include_str!("../../../configs/train-insert.toml")).unwrap();
         let clock =

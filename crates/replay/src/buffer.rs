@@ -19,7 +19,8 @@
 //!   the learner does not bootstrap). A truncated episode is not done: its
 //!   last chunk bootstraps from the episode's final observation, unless the
 //!   spec's [`Timeout::Terminal`] makes a time-limit step end it like a
-//!   terminated one.
+//!   terminated one. With [`Takeover::Terminal`], a chunk the policy began
+//!   ends (done, no bootstrap) before the first step a human took over.
 //!
 //! With an [`EpisodeStore`] behind it, every inserted episode is written
 //! durably before the buffer holds it, and [`ReplayBuffer::open`] loads the
@@ -198,6 +199,40 @@ pub struct ChunkSpec {
     /// What an episode's time limit means to the return (see [`Timeout`]).
     #[serde(default)]
     pub timeout: Timeout,
+    /// What a human taking over means to the return of a chunk the policy
+    /// began (see [`Takeover`]).
+    #[serde(default)]
+    pub takeover: Takeover,
+}
+
+/// What a human taking over inside a chunk transition that starts at a
+/// policy step means to it. Chunks that start at a human (or
+/// demonstration) step are the same either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Takeover {
+    /// The paper's and the authors': the executed chunk, the policy's steps
+    /// then the human's, is one transition whose return runs on and
+    /// bootstraps past the takeover. A policy that stalls until the person
+    /// steps in then earns the person's success.
+    #[default]
+    Bootstrap,
+    /// The transition stops before the first human step: done, with the
+    /// reward earned until then (no bootstrap), its actions the policy's
+    /// own, padded by repeating the last of them. A state the person had to
+    /// rescue is worth nothing to the policy, as it is in an evaluation
+    /// where nobody rescues it (an intervention as a failure signal, the
+    /// idea of RLIF).
+    Terminal,
+}
+
+impl fmt::Display for Takeover {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Takeover::Bootstrap => "bootstrap",
+            Takeover::Terminal => "terminal",
+        })
+    }
 }
 
 /// What the last step of an episode that hit its time limit (`truncated`)
@@ -538,9 +573,23 @@ impl ReplayBuffer {
         }
         // Non-empty: t < len.
         let ahead = &episode.steps[start.t..];
-        let actions = padded_actions(ahead, spec.chunk_len);
         let base = padded_actions(ahead, spec.horizon);
-        let ret = discounted_return(ahead, spec);
+        // With terminal takeovers, a chunk the policy began ends before the
+        // first human step (k >= 1: the first step is the policy's).
+        let takeover = (spec.takeover == Takeover::Terminal && ahead[0].source != Source::Human)
+            .then(|| {
+                ahead
+                    .iter()
+                    .take(spec.return_steps())
+                    .position(|step| step.source == Source::Human)
+            })
+            .flatten();
+        let own = &ahead[..takeover.unwrap_or(ahead.len())];
+        let actions = padded_actions(own, spec.chunk_len);
+        let mut ret = discounted_return(own, spec);
+        if takeover.is_some_and(|k| ret.steps == k) {
+            ret.done = true;
+        }
         let next_observation = ahead
             .get(ret.steps)
             .map_or(&episode.final_observation, |step| &step.observation);

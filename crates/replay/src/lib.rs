@@ -7,7 +7,7 @@ pub mod store;
 
 pub use buffer::{
     BufferError, ChunkSpec, ChunkStart, ChunkTransition, EpisodeProblem, ReplayBuffer, SampleFrom,
-    Timeout,
+    Takeover, Timeout,
 };
 pub use store::{
     EpisodeFile, EpisodeStore, EpisodeWriter, Quarantined, StoreError, StoreHeader, FORMAT_NAME,

@@ -15,7 +15,7 @@ use expo_core::{
 };
 use expo_replay::{
     BufferError, ChunkSpec, ChunkStart, EpisodeProblem, EpisodeStore, ReplayBuffer, SampleFrom,
-    StoreError, StoreHeader, Timeout,
+    StoreError, StoreHeader, Takeover, Timeout,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -103,6 +103,7 @@ fn spec(chunk_len: usize, horizon: usize, n_step: usize) -> ChunkSpec {
         gamma: 0.9,
         n_step,
         timeout: Timeout::Bootstrap,
+        takeover: Takeover::Bootstrap,
     }
 }
 
@@ -241,6 +242,51 @@ fn a_chunk_across_an_intervention_holds_the_executed_human_actions() {
     assert!(!buffer.chunk(start(0, 7), &s).unwrap().any_human);
     // A human step inside the base horizon but outside the executed chunk.
     assert!(!buffer.chunk(start(0, 0), &spec(2, 6, 1)).unwrap().any_human);
+}
+
+#[test]
+fn with_terminal_takeovers_a_policy_chunk_ends_before_the_humans_first_step() {
+    let mut e = online(0, 10, Ending::Success);
+    for step in &mut e.steps {
+        step.reward = 1.0;
+    }
+    for t in [3, 4] {
+        e.steps[t].action = Action::new(vec![-1.0, 1.0]);
+        e.steps[t].source = Source::Human;
+    }
+    let buffer = buffer_of(vec![e]);
+    let terminal = ChunkSpec {
+        takeover: Takeover::Terminal,
+        ..spec(4, 6, 1)
+    };
+    // Policy steps 1 and 2, then the human: done after the policy's two,
+    // with its own actions (the last one repeated), never the human's.
+    let c = buffer.chunk(start(0, 1), &terminal).unwrap();
+    assert!(c.done && !c.any_human);
+    assert_eq!(c.valid, 2);
+    assert_eq!(c.actions, vec![0.1, -0.1, 0.2, -0.2, 0.2, -0.2, 0.2, -0.2]);
+    assert_close(c.reward, 1.9, "1 + 0.9");
+    assert_eq!(c.next_observation, &obs(3));
+    // The base policy's target is still what was executed.
+    assert_eq!(&c.base_actions[4..8], &[-1.0, 1.0, -1.0, 1.0]);
+    // The same chunk bootstraps through the takeover by default.
+    let b = buffer.chunk(start(0, 1), &spec(4, 6, 1)).unwrap();
+    assert!(!b.done && b.any_human && b.valid == 4);
+    assert_close(b.reward, 3.439, "four steps");
+    // Chunks that start at the human's step, or after the takeover, are
+    // the same either way.
+    for t in [3, 5] {
+        let (a, b) = (
+            buffer.chunk(start(0, t), &terminal).unwrap(),
+            buffer.chunk(start(0, t), &spec(4, 6, 1)).unwrap(),
+        );
+        assert_eq!(a, b, "start {t}");
+        assert!(!a.done, "start {t}");
+    }
+    // The spec's old serialised form (no `takeover`) reads as bootstrap.
+    let old: ChunkSpec =
+        serde_json::from_str(r#"{"chunk_len":4,"horizon":8,"gamma":0.99,"n_step":1}"#).unwrap();
+    assert_eq!(old.takeover, Takeover::Bootstrap);
 }
 
 #[test]

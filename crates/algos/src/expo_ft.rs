@@ -46,6 +46,11 @@ pub enum BaseData {
     /// Demonstrations plus the human segments of online episodes
     /// (HG-DAgger's imitation data).
     DemosAndHuman,
+    /// Successful episodes without the policy's steps before a human
+    /// takeover (what the person had to rescue); their human segments and
+    /// the policy's steps after the last one stay. See
+    /// [`SampleFrom::SuccessfulUnrescued`].
+    SuccessfulUnrescued,
 }
 
 impl BaseData {
@@ -55,6 +60,7 @@ impl BaseData {
             BaseData::All => SampleFrom::All,
             BaseData::Successful => SampleFrom::SuccessfulOnly,
             BaseData::DemosAndHuman => SampleFrom::DemosAndHuman,
+            BaseData::SuccessfulUnrescued => SampleFrom::SuccessfulUnrescued,
         }
     }
 }

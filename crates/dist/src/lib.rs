@@ -176,11 +176,31 @@ pub struct ProcessGroup {
 unsafe impl Send for ProcessGroup {}
 unsafe impl Sync for ProcessGroup {}
 
+/// Turns libtorch's flight recorder off (`TORCH_FR_BUFFER_SIZE=0`) before
+/// the first group, unless either of its variables is set. The recorder (a
+/// trace of collectives in one process-wide buffer, for dumps after a hang)
+/// writes its map of group statuses before it takes its lock
+/// (`FlightRecorder::recordWithResetEnabled`), so two groups in one process
+/// that start collectives at once can corrupt the map: the two-rank tests,
+/// whose ranks are threads, died with SIGSEGV in it about once in 800 runs
+/// (the core's backtrace: `_M_release` under `recordWithResetEnabled` under
+/// `ProcessGroupGloo::enqueue`). Nothing here reads its trace.
+fn disable_flight_recorder() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let set = |k: &str| std::env::var_os(k).is_some();
+        if !set("TORCH_FR_BUFFER_SIZE") && !set("TORCH_NCCL_TRACE_BUFFER_SIZE") {
+            std::env::set_var("TORCH_FR_BUFFER_SIZE", "0");
+        }
+    });
+}
+
 impl ProcessGroup {
     /// Joins the group (blocks until every rank has, or `timeout`). Rank 0
     /// hosts the rendezvous store on `addr:port`.
     pub fn new(r: &Rendezvous, timeout: Duration) -> Result<Self, DistError> {
         r.validate()?;
+        disable_flight_recorder();
         let addr = CString::new(r.addr.as_str())
             .map_err(|_| DistError::Config(format!("MASTER_ADDR {:?} holds a NUL", r.addr)))?;
         let mut err = std::ptr::null_mut();

@@ -203,3 +203,16 @@ fn torchruns_variables_are_read_and_bad_ones_named() {
         assert!(err.contains(words), "{bad:?}: {err}");
     }
 }
+
+/// Joining a group turns libtorch's flight recorder off (its status map is
+/// written outside its lock: two groups in one process, like these tests'
+/// ranks, crashed in it), where the variable was not set already.
+#[test]
+fn joining_a_group_turns_the_flight_recorder_off() {
+    on_ranks(2, Duration::from_secs(20), |g| g.barrier().unwrap());
+    assert_eq!(
+        std::env::var("TORCH_FR_BUFFER_SIZE").as_deref(),
+        Ok("0"),
+        "the flight recorder is still on"
+    );
+}

@@ -631,6 +631,17 @@ mod tests {
         let mut back = takeover.clone();
         back.agent.takeover = preset.agent.takeover;
         assert_eq!(back, preset);
+        let unrescued = TrainConfig::from_toml(include_str!(
+            "../../../configs/ablations/pool-shot-unrescued.toml"
+        ))
+        .unwrap();
+        assert_eq!(
+            unrescued.agent.base_data.sample_from(),
+            expo_replay::SampleFrom::SuccessfulUnrescued
+        );
+        let mut back = unrescued.clone();
+        back.agent.base_data = preset.agent.base_data;
+        assert_eq!(back, preset);
         let insert =
             TrainConfig::from_toml(include_str!("../../../configs/train-insert.toml")).unwrap();
         let clock =

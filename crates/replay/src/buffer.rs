@@ -111,16 +111,43 @@ pub enum SampleFrom {
     /// HG-DAgger. A chunk starting near a segment's end runs on into the
     /// steps after it.
     DemosAndHuman,
+    /// Successful episodes without the steps a person had to rescue: an
+    /// online episode a human stepped into keeps its human segments and the
+    /// policy's steps after the last of them, not the policy's steps before
+    /// a takeover (a stall the person ended: imitating it teaches the base
+    /// policy to stall until someone steps in).
+    SuccessfulUnrescued,
+}
+
+/// The maximal runs of `Source::Human` steps of `episode`, `(first, len)`.
+fn human_runs(episode: &Episode) -> Vec<(usize, usize)> {
+    let mut runs = Vec::new();
+    let mut start = None;
+    for (t, s) in episode.steps.iter().enumerate() {
+        match (s.source == Source::Human, start) {
+            (true, None) => start = Some(t),
+            (false, Some(a)) => {
+                runs.push((a, t - a));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(a) = start {
+        runs.push((a, episode.len() - a));
+    }
+    runs
 }
 
 impl SampleFrom {
     /// Every filter, in declaration order.
-    pub const ALL: [SampleFrom; 5] = [
+    pub const ALL: [SampleFrom; 6] = [
         SampleFrom::All,
         SampleFrom::Demonstrations,
         SampleFrom::Online,
         SampleFrom::SuccessfulOnly,
         SampleFrom::DemosAndHuman,
+        SampleFrom::SuccessfulUnrescued,
     ];
 
     /// Whether `episode` passes this filter (wholly or in part).
@@ -137,24 +164,17 @@ impl SampleFrom {
             SampleFrom::Online => episode.meta.kind == EpisodeKind::Online,
             SampleFrom::SuccessfulOnly => episode.success(),
             SampleFrom::DemosAndHuman if episode.meta.kind == EpisodeKind::Demonstration => true,
-            SampleFrom::DemosAndHuman => {
-                let mut runs = Vec::new();
-                let mut start = None;
-                for (t, s) in episode.steps.iter().enumerate() {
-                    match (s.source == Source::Human, start) {
-                        (true, None) => start = Some(t),
-                        (false, Some(a)) => {
-                            runs.push((a, t - a));
-                            start = None;
-                        }
-                        _ => {}
-                    }
-                }
-                if let Some(a) = start {
-                    runs.push((a, episode.len() - a));
+            SampleFrom::DemosAndHuman => return human_runs(episode),
+            SampleFrom::SuccessfulUnrescued if episode.success() => {
+                let mut runs = human_runs(episode);
+                // The last human segment runs on to the episode's end.
+                match runs.last_mut() {
+                    Some(last) => last.1 = episode.len() - last.0,
+                    None => runs = whole,
                 }
                 return runs;
             }
+            SampleFrom::SuccessfulUnrescued => false,
         };
         if take && !episode.is_empty() {
             whole
@@ -172,6 +192,9 @@ impl fmt::Display for SampleFrom {
             SampleFrom::Online => "online episodes",
             SampleFrom::SuccessfulOnly => "successful episodes",
             SampleFrom::DemosAndHuman => "demonstrations and human segments",
+            SampleFrom::SuccessfulUnrescued => {
+                "successful episodes without the steps a person rescued"
+            }
         })
     }
 }
@@ -716,6 +739,7 @@ struct FilterIndices {
     online: FilterIndex,
     successful: FilterIndex,
     demos_and_human: FilterIndex,
+    successful_unrescued: FilterIndex,
 }
 
 impl FilterIndices {
@@ -726,6 +750,7 @@ impl FilterIndices {
             SampleFrom::Online => &self.online,
             SampleFrom::SuccessfulOnly => &self.successful,
             SampleFrom::DemosAndHuman => &self.demos_and_human,
+            SampleFrom::SuccessfulUnrescued => &self.successful_unrescued,
         }
     }
 
@@ -736,6 +761,7 @@ impl FilterIndices {
             SampleFrom::Online => &mut self.online,
             SampleFrom::SuccessfulOnly => &mut self.successful,
             SampleFrom::DemosAndHuman => &mut self.demos_and_human,
+            SampleFrom::SuccessfulUnrescued => &mut self.successful_unrescued,
         }
     }
 }

@@ -290,6 +290,35 @@ fn with_terminal_takeovers_a_policy_chunk_ends_before_the_humans_first_step() {
 }
 
 #[test]
+fn unrescued_successes_drop_the_policys_steps_before_the_last_takeover() {
+    let mut rescued = online(0, 10, Ending::Success);
+    for t in [1, 4, 5] {
+        rescued.steps[t].source = Source::Human;
+    }
+    let f = SampleFrom::SuccessfulUnrescued;
+    // The first human step alone, then the last segment to the end; the
+    // policy's steps 0, 2 and 3 (before a takeover) are left out.
+    assert_eq!(f.segments(&rescued), vec![(1, 1), (4, 6)]);
+    assert_eq!(SampleFrom::SuccessfulOnly.segments(&rescued), vec![(0, 10)]);
+    let own = online(1, 6, Ending::Success);
+    assert_eq!(f.segments(&own), vec![(0, 6)]);
+    let demo = episode(2, EpisodeKind::Demonstration, 5, Ending::Success);
+    assert_eq!(f.segments(&demo), vec![(0, 5)]);
+    let mut failed = online(3, 8, Ending::TimeLimit);
+    failed.steps[2].source = Source::Human;
+    assert!(f.segments(&failed).is_empty());
+    // The buffer samples from exactly those steps.
+    let buffer = buffer_of(vec![rescued, own, failed, demo]);
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for start in buffer.sample_starts(200, f, &mut rng).unwrap() {
+        assert!(
+            !(start.episode == 0 && [0, 2, 3].contains(&start.t)) && start.episode != 2,
+            "{start:?}"
+        );
+    }
+}
+
+#[test]
 fn two_step_returns_cover_two_chunks() {
     let mut ones = online(0, 10, Ending::TimeLimit);
     for step in &mut ones.steps {

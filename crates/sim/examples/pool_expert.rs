@@ -3,23 +3,16 @@
 //! (`POOL_CONFIG=file.toml` changes the task's fields).
 
 use expo_core::{EpisodeKind, EpisodeMeta};
-use expo_sim::{expert_episode, PoolShot, PoolShotConfig, ScriptedExpert};
+use expo_sim::{expert_episode, PoolShot, ScriptedExpert};
+
+mod common;
 
 fn main() {
     let noises: Vec<f32> = std::env::args()
         .skip(1)
         .filter_map(|a| a.parse().ok())
         .collect();
-    // POOL_CONFIG=file.toml: fields of PoolShotConfig to change.
-    let cfg = match std::env::var("POOL_CONFIG") {
-        Ok(path) => PoolShotConfig::from_file(std::path::Path::new(&path)).expect("a valid config"),
-        Err(_) => PoolShotConfig::default(),
-    };
-    let mut env = PoolShot::new(PoolShotConfig {
-        render: false,
-        ..cfg
-    })
-    .expect("the config is valid");
+    let mut env = common::pool_env();
     if std::env::var("TRACE").is_ok() {
         trace(&mut env, 0, noises[0]);
         return;

@@ -5,7 +5,9 @@
 //! (`POOL_CONFIG=file.toml` changes the task's fields).
 
 use expo_core::{Action, Env};
-use expo_sim::{PoolShot, PoolShotConfig, ScriptedTask};
+use expo_sim::ScriptedTask;
+
+mod common;
 
 fn main() {
     let args: Vec<f32> = std::env::args()
@@ -17,15 +19,7 @@ fn main() {
         _ => (0.5, 1.6, 0.05),
     };
     let seeds = args.get(3).map_or(20, |&n| n as u64);
-    let cfg = match std::env::var("POOL_CONFIG") {
-        Ok(path) => PoolShotConfig::from_file(std::path::Path::new(&path)).expect("a valid config"),
-        Err(_) => PoolShotConfig::default(),
-    };
-    let mut env = PoolShot::new(PoolShotConfig {
-        render: false,
-        ..cfg
-    })
-    .expect("the config is valid");
+    let mut env = common::pool_env();
     let mut k = lo;
     while k <= hi + 1e-6 {
         let (mut row, mut wins, mut first) = (String::new(), 0, 0);

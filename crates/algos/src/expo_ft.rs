@@ -738,6 +738,30 @@ pub struct Decision {
     pub q: f32,
 }
 
+/// The 2N candidates of one OTF decision ([`OtfPolicy::candidates`]): the N
+/// base chunks, then their N edits, each with its score (the minimum of the
+/// drawn target members); the decision takes the first highest.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Candidates {
+    /// `C` actions of `A` values each, flattened.
+    pub chunks: Vec<Vec<f32>>,
+    pub scores: Vec<f32>,
+    pub edited: Vec<bool>,
+}
+
+impl Candidates {
+    /// The candidate a decision takes: the first of the highest scores.
+    pub fn chosen(&self) -> usize {
+        let mut best = 0;
+        for (i, s) in self.scores.iter().enumerate() {
+            if *s > self.scores[best] {
+                best = i;
+            }
+        }
+        best
+    }
+}
+
 pub struct ExpoFt {
     cfg: ExpoFtConfig,
     layout: Layout,
@@ -1437,19 +1461,8 @@ impl ActingNets<'_> {
         let b = features.size()[0];
         let n = self.cfg.num_samples as i64;
         let d = base.size()[1];
-        let edit_in = features.repeat_interleave_self_int(n, 0, None);
-        // The edits alone: no log-prob is needed to choose.
-        let u = self
-            .edit
-            .sample_action(&Tensor::cat(&[&edit_in, base], 1), false)?;
-        let edited = self.apply_edit(base, &u);
-        // Candidates [B, 2N, D]: the N base chunks, then their N edits.
-        let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
-        let flat = candidates.view([b * 2 * n, d]);
-        let feats = features.repeat_interleave_self_int(2 * n, 0, None);
-        let j = members.size()[0];
-        let q = q_members(self.critic_target, &feats, &flat, members)?.view([j, b, 2 * n]);
-        let all = Tensor::arange(j, (Kind::Int64, q.device()));
+        let (candidates, q) = self.scored_candidates(features, base, members)?;
+        let all = Tensor::arange(q.size()[0], (Kind::Int64, q.device()));
         let (best, value) = otf_select(&q, &all);
         let chunk = candidates
             .gather(1, &best.view([b, 1, 1]).expand([b, 1, d], false), false)
@@ -1462,6 +1475,91 @@ impl ActingNets<'_> {
         })
     }
 
+    /// OTF's candidates, `[B, 2N, D]` (the N base chunks, then their N
+    /// edits), and every one's score by each of `members` of the target
+    /// heads, `[J, B, 2N]`.
+    fn scored_candidates(
+        &self,
+        features: &Tensor,
+        base: &Tensor,
+        members: &Tensor,
+    ) -> Result<(Tensor, Tensor), AgentError> {
+        let b = features.size()[0];
+        let n = self.cfg.num_samples as i64;
+        let d = base.size()[1];
+        let edit_in = features.repeat_interleave_self_int(n, 0, None);
+        // The edits alone: no log-prob is needed to choose.
+        let u = self
+            .edit
+            .sample_action(&Tensor::cat(&[&edit_in, base], 1), false)?;
+        let edited = self.apply_edit(base, &u);
+        let candidates = Tensor::cat(&[base.view([b, n, d]), edited.view([b, n, d])], 1);
+        let flat = candidates.view([b * 2 * n, d]);
+        let feats = features.repeat_interleave_self_int(2 * n, 0, None);
+        let j = members.size()[0];
+        let q = q_members(self.critic_target, &feats, &flat, members)?.view([j, b, 2 * n]);
+        Ok((candidates, q))
+    }
+
+    /// The candidates one decision on `obs` chooses among, with their
+    /// scores (the minimum over `members`): what [`Self::act`] computes
+    /// before its argmax, for tools that ask whether the critic prefers the
+    /// candidates that do better.
+    fn candidates(&self, obs: &Observation, members: &Tensor) -> Result<Candidates, AgentError> {
+        let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
+        let d = self.cfg.replan * self.layout.action_dim as usize;
+        let n = self.cfg.num_samples;
+        tch::no_grad(|| {
+            let (features, base) = self.encode_and_propose(&t, &mut DecisionTimings::default())?;
+            let (candidates, q) = self.scored_candidates(&features, &base, members)?;
+            let scores = q.min_dim(0, false).0.view([-1]);
+            let values = Vec::<f32>::try_from(&candidates.view([-1]))?;
+            Ok(Candidates {
+                chunks: values.chunks(d).map(|x| x.to_vec()).collect(),
+                scores: Vec::<f32>::try_from(&scores)?,
+                edited: (0..2 * n).map(|i| i >= n).collect(),
+            })
+        })
+    }
+
+    /// A decision's first half: the critic's features of `t` and the base
+    /// policy's N chunks `[N, C*A]` (encoders fused where they can be).
+    fn encode_and_propose(
+        &self,
+        t: &ObsTensors,
+        timings: &mut DecisionTimings,
+    ) -> Result<(Tensor, Tensor), AgentError> {
+        let (c, a) = (self.cfg.replan, self.layout.action_dim);
+        let n = self.cfg.num_samples as i64;
+        // The encoders fused afresh at every decision, from the weights
+        // as they are now (a snapshot kept between decisions measured
+        // no faster: oneDNN prepares its weights on every call), so no
+        // weight update can leave a stale copy behind.
+        let t0 = std::time::Instant::now();
+        let fused = FusedEncoders::fusable(&t.images)
+            .then(|| fuse_encoders(self.cfg, self.base, self.critic))
+            .flatten();
+        timings.fused_encoders = fused.is_some();
+        let (base_features, features) = match fused {
+            Some(fused) => {
+                // The critic's features last, the base's (if fused) before.
+                let mut encoded = fused.forward(&t.images, &t.proprio)?;
+                let critic = encoded
+                    .pop()
+                    .expect("FusedEncoders holds at least one encoder");
+                (encoded.pop(), critic)
+            }
+            None => (self.base.encode(t)?, self.critic.features(t)?),
+        };
+        timings.encoders = ms_since(t0);
+        let t0 = std::time::Instant::now();
+        let base = self
+            .base
+            .propose_encoded(t, base_features, n, c, self.cfg.flow_steps, a)?;
+        timings.propose = ms_since(t0);
+        Ok((features, base))
+    }
+
     /// One OTF decision for one observation, scored by `members` of the
     /// target heads; `timings` gets where its time went.
     fn act(
@@ -1472,36 +1570,9 @@ impl ActingNets<'_> {
     ) -> Result<Decision, AgentError> {
         let t0 = std::time::Instant::now();
         let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
-        let (c, a) = (self.cfg.replan, self.layout.action_dim);
-        let n = self.cfg.num_samples as i64;
         timings.input = ms_since(t0);
         tch::no_grad(|| {
-            // The encoders fused afresh at every decision, from the weights
-            // as they are now (a snapshot kept between decisions measured
-            // no faster: oneDNN prepares its weights on every call), so no
-            // weight update can leave a stale copy behind.
-            let t0 = std::time::Instant::now();
-            let fused = FusedEncoders::fusable(&t.images)
-                .then(|| fuse_encoders(self.cfg, self.base, self.critic))
-                .flatten();
-            timings.fused_encoders = fused.is_some();
-            let (base_features, features) = match fused {
-                Some(fused) => {
-                    // The critic's features last, the base's (if fused) before.
-                    let mut encoded = fused.forward(&t.images, &t.proprio)?;
-                    let critic = encoded
-                        .pop()
-                        .expect("FusedEncoders holds at least one encoder");
-                    (encoded.pop(), critic)
-                }
-                None => (self.base.encode(&t)?, self.critic.features(&t)?),
-            };
-            timings.encoders = ms_since(t0);
-            let t0 = std::time::Instant::now();
-            let base =
-                self.base
-                    .propose_encoded(&t, base_features, n, c, self.cfg.flow_steps, a)?;
-            timings.propose = ms_since(t0);
+            let (features, base) = self.encode_and_propose(&t, timings)?;
             let t0 = std::time::Instant::now();
             let choice = self.otf(&features, &base, members)?;
             timings.edit_and_score = ms_since(t0);
@@ -1661,6 +1732,14 @@ impl OtfPolicy {
     /// Where the last [`Policy::act`] decision's time went.
     pub fn last_decision_timings(&self) -> &DecisionTimings {
         &self.timings
+    }
+
+    /// The candidates a [`Policy::act`] from this RNG state would choose
+    /// among, with their scores (it draws from the RNG as `act` does).
+    pub fn candidates(&mut self, obs: &Observation) -> Result<Candidates, AgentError> {
+        reseed_torch(&mut self.rng);
+        let members = target_members(&mut self.rng, &self.cfg, self.device);
+        self.nets().candidates(obs, &members)
     }
 
     /// Where this copy lives.

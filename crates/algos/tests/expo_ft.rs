@@ -286,6 +286,43 @@ fn a_published_copy_acts_like_the_agent_until_the_agent_updates() {
     assert_eq!(x.chunk, y.chunk);
 }
 
+/// The candidates a decision chooses among, from the same RNG state: the
+/// decision's chunk is the highest-scored one and its `q` that score; the
+/// last N are edits of the first N, within `edit_scale` of them.
+#[test]
+fn a_decisions_candidates_hold_its_chunk_as_the_best_scored() {
+    use expo_algos::Policy;
+    let _t = torch_lock();
+    let (agent, obs) = tiny_agent();
+    let mut copy = agent.acting_copy(3).unwrap();
+    let mut twin = agent.acting_copy(4).unwrap();
+    agent_rng_align(&mut copy, &mut twin);
+    let decision = Policy::act(&mut copy, &obs).unwrap();
+    let cands = twin.candidates(&obs).unwrap();
+    let cfg = tiny_config();
+    let n = cfg.num_samples;
+    assert_eq!(cands.chunks.len(), 2 * n);
+    assert_eq!(cands.scores.len(), 2 * n);
+    assert_eq!(cands.edited, (0..2 * n).map(|i| i >= n).collect::<Vec<_>>());
+    let best = cands.chosen();
+    assert_eq!(cands.chunks[best], decision.chunk);
+    assert_eq!(cands.scores[best], decision.q);
+    assert_eq!(best >= n, decision.edited);
+    let beta = cfg.edit_scale as f32;
+    for i in 0..n {
+        let (b, e) = (&cands.chunks[i], &cands.chunks[n + i]);
+        assert!(b.iter().zip(e).all(|(x, y)| (x - y).abs() <= beta + 1e-6));
+        assert_ne!(b, e, "candidate {i}: the edit changed nothing");
+    }
+    // Scores differ between candidates (a constant critic would make the
+    // choice the first by default).
+    assert!(cands.scores.iter().any(|s| *s != cands.scores[0]));
+}
+
+fn agent_rng_align(a: &mut expo_algos::expo_ft::OtfPolicy, b: &mut expo_algos::expo_ft::OtfPolicy) {
+    *b.rng_mut() = a.rng_mut().clone();
+}
+
 #[test]
 fn the_entropy_target_is_in_the_scaled_edits_units() {
     // D = 40 (C = 8, A = 5), beta = 0.2: -20 + 40 ln 0.2 = -84.3775; the

@@ -536,6 +536,10 @@ const STROKE_YAW: f32 = 0.04;
 /// How far behind the set-up point the expert squares up before a stroke
 /// off the line, m.
 const RUN_UP: f32 = 0.04;
+/// The cue is off course once it is this close to the cue ball (its nearest
+/// point to the ball's surface, m) without being on the aiming line: nearer
+/// than the run-up point puts it (6 cm), so only a stroke under way counts.
+const OFF_COURSE_GAP: f32 = 0.04;
 
 impl ScriptedTask for PoolShot {
     /// Off the aiming line, square up on it at the run-up point behind the
@@ -622,6 +626,26 @@ impl ScriptedTask for PoolShot {
     /// The shot is taken (cleanly).
     fn secured(&self, _share: f32) -> bool {
         self.state.shot && !self.state.foul
+    }
+
+    /// Closing on the cue ball, before the shot, off the aiming line (more
+    /// than the stroke's tolerances across it or off its heading): a stroke
+    /// about to send the cue ball wide, the trained policy's most common
+    /// failure (docs/results.md). Where a person watching would step in.
+    fn off_course(&self) -> bool {
+        let s = &self.state;
+        if s.shot || s.foul {
+            return false;
+        }
+        let r = self.cfg.ball_radius;
+        if segment_distance(s.white, s.tip_back(), s.cue_tip()) - r > OFF_COURSE_GAP {
+            return false;
+        }
+        let (setup, dir) = self.aim();
+        let err = setup - s.grip;
+        let across = (err - dir * err.dot(dir)).length();
+        let yaw_err = wrap_pi(dir.y.atan2(dir.x) - s.yaw);
+        across > STROKE_ACROSS || yaw_err.abs() > STROKE_YAW
     }
 }
 

@@ -127,6 +127,69 @@ fn set_up(env: &mut PoolShot, seed: u64) {
     });
 }
 
+/// The expert's strokes (with the human's noise, 0.05) are never off
+/// course; a cue set up square behind the ball but turned 0.1 rad, or moved
+/// 1 cm across the line, is off course there, not where the cue is still
+/// well back from the ball, and a stroke from it misses: where the person
+/// watching steps in is where the shot would fail.
+#[test]
+fn the_cue_closing_on_the_ball_off_the_aiming_line_is_off_course() {
+    use expo_sim::ScriptedTask;
+    let mut env = env();
+    let mut near = 0;
+    for seed in 0..20 {
+        env.reset(seed).unwrap();
+        let mut expert = ScriptedExpert::new(0.05, seed).unwrap();
+        for tick in 0..env.config().time_limit {
+            assert!(
+                !env.off_course(),
+                "seed {seed} tick {tick}: the expert's own stroke is off course"
+            );
+            let s = *env.state();
+            near += ((s.cue_tip() - s.white).length() < 0.06) as u32;
+            let t = env.step(&expert.act(&env)).unwrap();
+            if t.terminated || t.truncated {
+                break;
+            }
+        }
+    }
+    assert!(
+        near >= 20,
+        "the expert's cue came near the ball only {near} times"
+    );
+    for (yaw, across) in [(0.1, 0.0), (-0.1, 0.0), (0.0, 0.01), (0.0, -0.01)] {
+        set_up(&mut env, 3);
+        let (_, dir) = env.aim();
+        let side = Vec3::new(-dir.y, dir.x, 0.0);
+        let s = *env.state();
+        let aimed = PoolState {
+            grip: s.grip + side * across,
+            yaw: s.yaw + yaw,
+            ..s
+        };
+        env.set_state(PoolState {
+            grip: aimed.grip - aimed.cue_dir() * 0.05,
+            ..aimed
+        });
+        assert!(
+            !env.off_course(),
+            "yaw {yaw} across {across}: off course 5 cm further back"
+        );
+        env.set_state(aimed);
+        assert!(
+            env.off_course(),
+            "yaw {yaw} across {across}: not off course"
+        );
+        let t = stroke(&mut env, 0.7, 4);
+        assert!(
+            !t.success,
+            "yaw {yaw} across {across}: the stroke pocketed the black ball"
+        );
+    }
+    set_up(&mut env, 3);
+    assert!(!env.off_course(), "square on the line, yet off course");
+}
+
 #[test]
 fn the_success_rule_fails_a_foul_a_pocketed_white_and_a_short_shot() {
     let base = PoolState {

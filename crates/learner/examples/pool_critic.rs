@@ -63,6 +63,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (mut decisions, mut chosen_wins, mut any_wins) = (0, 0, 0);
     let (mut share_sum, mut pairs, mut ordered) = (0.0, 0u64, 0.0);
     let (mut episode_wins, mut chosen_waits) = (0, 0);
+    let (mut both, mut shoot_q, mut wait_q) = (0, 0.0, 0.0);
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i)?;
         'ep: loop {
@@ -98,6 +99,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         }
                     }
                     let waits = outcomes.iter().filter(|o| !o.0).count();
+                    // Mean score of the candidates that shoot, of those
+                    // that take no shot, where a decision has both.
+                    let mean = |shoots: bool| {
+                        let v: Vec<f32> = (0..outcomes.len())
+                            .filter(|&k| outcomes[k].0 == shoots)
+                            .map(|k| cands.scores[k])
+                            .collect();
+                        v.iter().sum::<f32>() as f64 / v.len().max(1) as f64
+                    };
+                    if waits > 0 && waits < outcomes.len() {
+                        both += 1;
+                        shoot_q += mean(true);
+                        wait_q += mean(false);
+                    }
                     decisions += 1;
                     chosen_waits += !outcomes[best].0 as u32;
                     share_sum += share;
@@ -143,6 +158,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         100.0 * share_sum / decisions.max(1) as f64,
         100.0 * chosen_wins as f64 / decisions.max(1) as f64,
         ordered / pairs.max(1) as f64
+    );
+    println!(
+        "where some candidates shoot and some do not ({both} decisions), their mean \
+         scores: {:.3} shooting, {:.3} not",
+        shoot_q / both.max(1) as f64,
+        wait_q / both.max(1) as f64
     );
     Ok(())
 }

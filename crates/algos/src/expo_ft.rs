@@ -1735,8 +1735,16 @@ impl OtfPolicy {
     }
 
     /// The candidates a [`Policy::act`] from this RNG state would choose
-    /// among, with their scores (it draws from the RNG as `act` does).
+    /// among, with their scores (it draws from the RNG as `act` does). An
+    /// imitation-only policy chooses among none: an error.
     pub fn candidates(&mut self, obs: &Observation) -> Result<Candidates, AgentError> {
+        if self.cfg.imitation_only {
+            return Err(AgentError::Config(
+                "an imitation-only policy acts on the base policy's sample: it has no \
+                 candidates to score"
+                    .into(),
+            ));
+        }
         reseed_torch(&mut self.rng);
         let members = target_members(&mut self.rng, &self.cfg, self.device);
         self.nets().candidates(obs, &members)

@@ -317,6 +317,23 @@ fn a_decisions_candidates_hold_its_chunk_as_the_best_scored() {
     // Scores differ between candidates (a constant critic would make the
     // choice the first by default).
     assert!(cands.scores.iter().any(|s| *s != cands.scores[0]));
+    // An imitation-only policy has none.
+    let imitation = ExpoFt::new(
+        ExpoFtConfig {
+            imitation_only: true,
+            ..tiny_config()
+        },
+        tiny_layout(),
+        0,
+        Device::Cpu,
+    )
+    .unwrap();
+    let err = imitation
+        .acting_copy(3)
+        .unwrap()
+        .candidates(&obs)
+        .unwrap_err();
+    assert!(err.to_string().contains("no candidates"), "{err}");
 }
 
 fn agent_rng_align(a: &mut expo_algos::expo_ft::OtfPolicy, b: &mut expo_algos::expo_ft::OtfPolicy) {

@@ -2,8 +2,8 @@
 //! a pool-shot checkpoint, at every decision whose candidates take the shot,
 //! each of the 2N candidates is played out on a copy of the table (its C
 //! actions, then the cue held still until the balls stop) and scored by
-//! the outcome (a candidate that takes no shot within its chunk is left
-//! undecided). Prints, per such decision, the pocketing share of the
+//! the outcome (a candidate that takes no shot within its chunk counts as
+//! not pocketing, and stays out of the pairs below). Prints, per such decision, the pocketing share of the
 //! candidates, how many take no shot, what the chosen one does, and how
 //! often, of two candidates that shoot, the pocketing one outscores the
 //! missing one (0.5: the critic cannot tell them apart; above: it prefers

@@ -7,12 +7,11 @@
 
 use std::path::Path;
 
-use expo_algos::expo_ft::{BatchPurpose, Layout};
-use expo_algos::Agent;
+use expo_algos::expo_ft::Layout;
 use expo_core::Env;
-use expo_learner::sampling::{sample_batch, Draw};
+use expo_learner::sampling::Sampling;
 use expo_learner::{checkpoint, train::make_expo_ft};
-use expo_replay::{EpisodeStore, ReplayBuffer, SampleFrom};
+use expo_replay::{EpisodeStore, ReplayBuffer};
 use expo_sim::PoolShot;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -32,21 +31,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut agent = make_expo_ft(&cfg, layout)?;
     let state = checkpoint::load(&dir, &mut agent)?;
     let buffer = ReplayBuffer::open(EpisodeStore::open(&run.join("replay"))?)?;
-    let spec = cfg.agent.chunk_spec();
-    let base_from = cfg.agent.base_data.sample_from();
+    let buffer = std::sync::RwLock::new(buffer);
+    let sampling = Sampling::new(&cfg, cameras);
     let started = std::time::Instant::now();
     for r in 0..rounds {
-        let info = agent.update_round(&mut |rng, n, purpose| {
-            let draw = match purpose {
-                BatchPurpose::Critic => Draw::critic(cfg.agent.demo_fraction),
-                BatchPurpose::Base => Draw::From(base_from),
-                BatchPurpose::DemosAndOnline => Draw::Mixed {
-                    demo_side: SampleFrom::DemosAndHuman,
-                    fraction: 0.5,
-                },
-            };
-            sample_batch(&buffer, &spec, draw, &cameras, rng, n)
-        })?;
+        let info = sampling.round(&mut agent, &buffer)?;
         if (r + 1) % 10 == 0 {
             eprintln!(
                 "round {}/{rounds} ({:.0} s): {:?}",

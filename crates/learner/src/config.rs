@@ -399,11 +399,20 @@ mod tests {
         text: &str,
         restore: impl Fn(&mut TrainConfig, &TrainConfig),
     ) -> TrainConfig {
-        let default = TrainConfig::default();
+        differing_from_only_in(&TrainConfig::default(), text, restore)
+    }
+
+    /// Parses `text` and asserts that `restore`, which copies the settings
+    /// it changes back from `base`, makes it `base`.
+    fn differing_from_only_in(
+        base: &TrainConfig,
+        text: &str,
+        restore: impl Fn(&mut TrainConfig, &TrainConfig),
+    ) -> TrainConfig {
         let preset = TrainConfig::from_toml(text).unwrap();
         let mut back = preset.clone();
-        restore(&mut back, &default);
-        assert_eq!(back, default);
+        restore(&mut back, base);
+        assert_eq!(&back, base);
         preset
     }
 
@@ -587,21 +596,22 @@ mod tests {
     fn the_task_ablations_differ_from_their_tasks_preset_in_their_one_setting() {
         let preset =
             TrainConfig::from_toml(include_str!("../../../configs/train-pool-shot.toml")).unwrap();
-        let clock = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/pool-shot-clock.toml"
-        ))
-        .unwrap();
+        let clock = differing_from_only_in(
+            &preset,
+            include_str!("../../../configs/ablations/pool-shot-clock.toml"),
+            |c, p| {
+                c.pool_shot = p.pool_shot.clone();
+                c.agent.timeout = p.agent.timeout;
+            },
+        );
         let pool = clock.pool_shot.as_ref().expect("a [pool_shot] task");
         assert!(pool.clock && !preset.pool_shot.as_ref().is_some_and(|p| p.clock));
         assert_eq!(clock.agent.timeout, expo_replay::Timeout::Terminal);
-        let mut back = clock.clone();
-        back.pool_shot = preset.pool_shot.clone();
-        back.agent.timeout = preset.agent.timeout;
-        assert_eq!(back, preset);
-        let min10 = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/pool-shot-min10.toml"
-        ))
-        .unwrap();
+        let min10 = differing_from_only_in(
+            &preset,
+            include_str!("../../../configs/ablations/pool-shot-min10.toml"),
+            |c, p| c.agent.target_subsample = p.agent.target_subsample,
+        );
         assert_eq!(
             (min10.agent.target_subsample, preset.agent.target_subsample),
             (10, 2)
@@ -610,13 +620,11 @@ mod tests {
             min10.agent.target_subsample as i64,
             min10.agent.critic.members
         );
-        let mut back = min10.clone();
-        back.agent.target_subsample = preset.agent.target_subsample;
-        assert_eq!(back, preset);
-        let takeover = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/pool-shot-takeover-terminal.toml"
-        ))
-        .unwrap();
+        let takeover = differing_from_only_in(
+            &preset,
+            include_str!("../../../configs/ablations/pool-shot-takeover-terminal.toml"),
+            |c, p| c.agent.takeover = p.agent.takeover,
+        );
         assert_eq!(
             (takeover.agent.takeover, preset.agent.takeover),
             (
@@ -628,31 +636,27 @@ mod tests {
             takeover.agent.chunk_spec().takeover,
             takeover.agent.takeover
         );
-        let mut back = takeover.clone();
-        back.agent.takeover = preset.agent.takeover;
-        assert_eq!(back, preset);
-        let unrescued = TrainConfig::from_toml(include_str!(
-            "../../../configs/ablations/pool-shot-unrescued.toml"
-        ))
-        .unwrap();
+        let unrescued = differing_from_only_in(
+            &preset,
+            include_str!("../../../configs/ablations/pool-shot-unrescued.toml"),
+            |c, p| c.agent.base_data = p.agent.base_data,
+        );
         assert_eq!(
             unrescued.agent.base_data.sample_from(),
             expo_replay::SampleFrom::SuccessfulUnrescued
         );
-        let mut back = unrescued.clone();
-        back.agent.base_data = preset.agent.base_data;
-        assert_eq!(back, preset);
         let insert =
             TrainConfig::from_toml(include_str!("../../../configs/train-insert.toml")).unwrap();
-        let clock =
-            TrainConfig::from_toml(include_str!("../../../configs/ablations/insert-clock.toml"))
-                .unwrap();
+        let clock = differing_from_only_in(
+            &insert,
+            include_str!("../../../configs/ablations/insert-clock.toml"),
+            |c, i| {
+                c.insert = i.insert.clone();
+                c.agent.timeout = i.agent.timeout;
+            },
+        );
         assert!(clock.insert.as_ref().is_some_and(|i| i.clock));
         assert!(!insert.insert.as_ref().is_some_and(|i| i.clock));
-        let mut back = clock.clone();
-        back.insert = insert.insert.clone();
-        back.agent.timeout = insert.agent.timeout;
-        assert_eq!(back, insert);
     }
 
     #[test]

@@ -1,11 +1,15 @@
 //! Minibatches of chunk transitions drawn from the replay: what the SFT
 //! phase, the synchronous rounds and the updater thread all sample with.
 
-use expo_algos::expo_ft::ChunkBatch;
-use expo_algos::AgentError;
+use std::sync::{PoisonError, RwLock};
+
+use expo_algos::expo_ft::{BatchPurpose, ChunkBatch};
+use expo_algos::{Agent, AgentError, Metrics};
 use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
+
+use crate::{LearnerError, TrainConfig};
 
 /// Where a minibatch's transitions come from.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -55,4 +59,44 @@ pub fn sample_batch(
         .map(|s| buffer.chunk(*s, spec))
         .collect::<Result<Vec<_>, _>>()?;
     ChunkBatch::from_transitions(&transitions, cameras, Device::Cpu)
+}
+
+/// Where an update round's minibatches come from, by purpose: the
+/// learner's rounds and tools that run rounds on a stored replay.
+pub struct Sampling {
+    spec: ChunkSpec,
+    cameras: Vec<String>,
+    demo_fraction: Option<f32>,
+    base_from: SampleFrom,
+}
+
+impl Sampling {
+    pub fn new(cfg: &TrainConfig, cameras: Vec<String>) -> Self {
+        Self {
+            spec: cfg.agent.chunk_spec(),
+            cameras,
+            demo_fraction: cfg.agent.demo_fraction,
+            base_from: cfg.agent.base_data.sample_from(),
+        }
+    }
+
+    /// One update round on the whole buffer, read-locked per minibatch.
+    pub fn round<A: Agent>(
+        &self,
+        agent: &mut A,
+        buffer: &RwLock<ReplayBuffer>,
+    ) -> Result<Metrics, LearnerError> {
+        Ok(agent.update_round(&mut |rng, n, purpose| {
+            let draw = match purpose {
+                BatchPurpose::Critic => Draw::critic(self.demo_fraction),
+                BatchPurpose::Base => Draw::From(self.base_from),
+                BatchPurpose::DemosAndOnline => Draw::Mixed {
+                    demo_side: SampleFrom::DemosAndHuman,
+                    fraction: 0.5,
+                },
+            };
+            let buffer = buffer.read().unwrap_or_else(PoisonError::into_inner);
+            sample_batch(&buffer, &self.spec, draw, &self.cameras, rng, n)
+        })?)
+    }
 }

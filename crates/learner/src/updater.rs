@@ -20,11 +20,10 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock, RwLockReadGuard, Rw
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use expo_algos::expo_ft::BatchPurpose;
 use expo_algos::{Agent, Metrics};
-use expo_replay::{ChunkSpec, ReplayBuffer, SampleFrom};
+use expo_replay::ReplayBuffer;
 
-use crate::sampling::{sample_batch, Draw};
+use crate::sampling::Sampling;
 use crate::state::TrainerState;
 use crate::{checkpoint, LearnerError, TrainConfig};
 
@@ -40,45 +39,6 @@ pub(crate) fn read<T>(m: &RwLock<T>) -> RwLockReadGuard<'_, T> {
 
 pub(crate) fn write<T>(m: &RwLock<T>) -> RwLockWriteGuard<'_, T> {
     m.write().unwrap_or_else(PoisonError::into_inner)
-}
-
-/// Where update minibatches come from.
-pub(crate) struct Sampling {
-    spec: ChunkSpec,
-    cameras: Vec<String>,
-    demo_fraction: Option<f32>,
-    base_from: SampleFrom,
-}
-
-impl Sampling {
-    pub(crate) fn new(cfg: &TrainConfig, cameras: Vec<String>) -> Self {
-        Self {
-            spec: cfg.agent.chunk_spec(),
-            cameras,
-            demo_fraction: cfg.agent.demo_fraction,
-            base_from: cfg.agent.base_data.sample_from(),
-        }
-    }
-
-    /// One update round on the whole buffer, read-locked per minibatch.
-    pub(crate) fn round<A: Agent>(
-        &self,
-        agent: &mut A,
-        buffer: &RwLock<ReplayBuffer>,
-    ) -> Result<Metrics, LearnerError> {
-        Ok(agent.update_round(&mut |rng, n, purpose| {
-            let draw = match purpose {
-                BatchPurpose::Critic => Draw::critic(self.demo_fraction),
-                BatchPurpose::Base => Draw::From(self.base_from),
-                BatchPurpose::DemosAndOnline => Draw::Mixed {
-                    demo_side: SampleFrom::DemosAndHuman,
-                    fraction: 0.5,
-                },
-            };
-            let buffer = read(buffer);
-            sample_batch(&buffer, &self.spec, draw, &self.cameras, rng, n)
-        })?)
-    }
 }
 
 /// What the learner thread and the update thread share.

@@ -38,10 +38,11 @@ use crate::actor::{
 use crate::config::Schedule;
 use crate::metrics::MetricsLog;
 use crate::plot::{self, Panel, Series};
+use crate::sampling::Sampling;
 use crate::sampling::{sample_batch, Draw};
 pub use crate::state::{EvalRecord, Phase, TrainerState};
 use crate::streams::{mix, STREAM_ACTING, STREAM_DEMO, STREAM_EVAL, STREAM_EXPERT, STREAM_RANK};
-use crate::updater::{lock, read, write, Plan, Sampling, Updater};
+use crate::updater::{lock, read, write, Plan, Updater};
 use crate::{checkpoint, LearnerError, TrainConfig};
 
 mod curves;

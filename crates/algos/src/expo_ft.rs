@@ -746,10 +746,14 @@ pub struct Candidates {
     /// `C` actions of `A` values each, flattened.
     pub chunks: Vec<Vec<f32>>,
     pub scores: Vec<f32>,
-    pub edited: Vec<bool>,
 }
 
 impl Candidates {
+    /// Whether candidate `i` is an edit (the second half).
+    pub fn edited(&self, i: usize) -> bool {
+        i >= self.chunks.len() / 2
+    }
+
     /// The candidate a decision takes: the first of the highest scores.
     pub fn chosen(&self) -> usize {
         let mut best = 0;
@@ -1508,7 +1512,6 @@ impl ActingNets<'_> {
     fn candidates(&self, obs: &Observation, members: &Tensor) -> Result<Candidates, AgentError> {
         let t = ObsTensors::from_observations(&[obs], &self.layout.cameras, self.device)?;
         let d = self.cfg.replan * self.layout.action_dim as usize;
-        let n = self.cfg.num_samples;
         tch::no_grad(|| {
             let (features, base) = self.encode_and_propose(&t, &mut DecisionTimings::default())?;
             let (candidates, q) = self.scored_candidates(&features, &base, members)?;
@@ -1517,7 +1520,6 @@ impl ActingNets<'_> {
             Ok(Candidates {
                 chunks: values.chunks(d).map(|x| x.to_vec()).collect(),
                 scores: Vec::<f32>::try_from(&scores)?,
-                edited: (0..2 * n).map(|i| i >= n).collect(),
             })
         })
     }

@@ -303,11 +303,11 @@ fn a_decisions_candidates_hold_its_chunk_as_the_best_scored() {
     let n = cfg.num_samples;
     assert_eq!(cands.chunks.len(), 2 * n);
     assert_eq!(cands.scores.len(), 2 * n);
-    assert_eq!(cands.edited, (0..2 * n).map(|i| i >= n).collect::<Vec<_>>());
+    assert!((0..2 * n).all(|i| cands.edited(i) == (i >= n)));
     let best = cands.chosen();
     assert_eq!(cands.chunks[best], decision.chunk);
     assert_eq!(cands.scores[best], decision.q);
-    assert_eq!(best >= n, decision.edited);
+    assert_eq!(cands.edited(best), decision.edited);
     let beta = cfg.edit_scale as f32;
     for i in 0..n {
         let (b, e) = (&cands.chunks[i], &cands.chunks[n + i]);

@@ -40,6 +40,118 @@ fn play_out(sim: &mut PoolShot, state: PoolState, chunk: &[f32], a: usize) -> (b
     }
 }
 
+/// Of two candidates that both strike, one pocketing and one missing: the
+/// number of such pairs and how many the pocketing one outscores (ties
+/// count half).
+fn ranking(outcomes: &[(bool, bool)], scores: &[f32]) -> (u64, f64) {
+    let (mut pairs, mut ordered) = (0u64, 0.0);
+    for (x, ox) in outcomes.iter().enumerate() {
+        for (y, oy) in outcomes.iter().enumerate() {
+            if ox.1 && oy.0 && !oy.1 {
+                pairs += 1;
+                ordered += match scores[x].total_cmp(&scores[y]) {
+                    std::cmp::Ordering::Greater => 1.0,
+                    std::cmp::Ordering::Equal => 0.5,
+                    std::cmp::Ordering::Less => 0.0,
+                };
+            }
+        }
+    }
+    (pairs, ordered)
+}
+
+/// The mean score of the candidates that strike (`shoots`) or do not.
+fn mean_score(outcomes: &[(bool, bool)], scores: &[f32], shoots: bool) -> f64 {
+    let v: Vec<f64> = outcomes
+        .iter()
+        .zip(scores)
+        .filter(|(o, _)| o.0 == shoots)
+        .map(|(_, s)| *s as f64)
+        .collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Sums over the stroke decisions of a checkpoint's trials.
+#[derive(Default)]
+struct Totals {
+    decisions: u32,
+    pocketing_share: f64,
+    chosen_wins: u32,
+    chosen_waits: u32,
+    any_wins: u32,
+    pairs: u64,
+    ordered: f64,
+    /// Decisions with candidates that strike and candidates that do not,
+    /// and the sums of their mean scores.
+    mixed: u32,
+    shoot_q: f64,
+    wait_q: f64,
+    episode_wins: u32,
+}
+
+impl Totals {
+    /// Adds one decision's outcomes (per candidate: shot taken, pocketed);
+    /// `best` is the chosen candidate.
+    fn add(&mut self, i: u64, outcomes: &[(bool, bool)], scores: &[f32], best: usize, edit: bool) {
+        let wins = outcomes.iter().filter(|o| o.1).count();
+        let waits = outcomes.iter().filter(|o| !o.0).count();
+        let (p, o) = ranking(outcomes, scores);
+        if waits > 0 && waits < outcomes.len() {
+            self.mixed += 1;
+            self.shoot_q += mean_score(outcomes, scores, true);
+            self.wait_q += mean_score(outcomes, scores, false);
+        }
+        self.decisions += 1;
+        self.pocketing_share += wins as f64 / outcomes.len() as f64;
+        self.chosen_wins += outcomes[best].1 as u32;
+        self.chosen_waits += !outcomes[best].0 as u32;
+        self.any_wins += (wins > 0) as u32;
+        self.pairs += p;
+        self.ordered += o;
+        println!(
+            "trial {i:>2}: {wins:>2}/{} candidates pocket, {waits:>2} take no shot, \
+             the chosen ({}{best}) {}; pocketing above missing in {}",
+            outcomes.len(),
+            if edit { "edit " } else { "base " },
+            match outcomes[best] {
+                (_, true) => "pockets",
+                (true, false) => "misses",
+                (false, _) => "takes no shot",
+            },
+            if p > 0 {
+                format!("{:.2} of {p} pairs", o / p as f64)
+            } else {
+                "no pairs".into()
+            }
+        );
+    }
+
+    fn print(&self, trials: u64) {
+        let per = |x: f64| x / self.decisions.max(1) as f64;
+        println!(
+            "{} stroke decisions over {trials} trials ({} pocketed): candidates pocket \
+             {:.1}% on average, the chosen {} ({:.1}%; {} chosen take no shot), some \
+             candidate in {}; of two shots, the pocketing one scores higher in {:.2} of {} pairs",
+            self.decisions,
+            self.episode_wins,
+            100.0 * per(self.pocketing_share),
+            self.chosen_wins,
+            100.0 * per(self.chosen_wins as f64),
+            self.chosen_waits,
+            self.any_wins,
+            self.ordered / self.pairs.max(1) as f64,
+            self.pairs
+        );
+        println!(
+            "where some candidates shoot and some do not ({} decisions), their mean \
+             scores: {:.3} shooting, {:.3} not",
+            self.mixed,
+            self.shoot_q / self.mixed.max(1) as f64,
+            self.wait_q / self.mixed.max(1) as f64
+        );
+    }
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let dir = args
@@ -60,10 +172,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut agent = make_expo_ft(&cfg, layout)?;
     checkpoint::load(&dir, &mut agent)?;
     let mut policy = agent.acting_copy(EVAL_SEED_BASE)?;
-    let (mut decisions, mut chosen_wins, mut any_wins) = (0, 0, 0);
-    let (mut share_sum, mut pairs, mut ordered) = (0.0, 0u64, 0.0);
-    let (mut episode_wins, mut chosen_waits) = (0, 0);
-    let (mut both, mut shoot_q, mut wait_q) = (0, 0.0, 0.0);
+    let mut totals = Totals::default();
     for i in 0..trials {
         let mut obs = env.reset(EVAL_SEED_BASE + i)?;
         'ep: loop {
@@ -77,65 +186,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     .map(|c| play_out(&mut sim, state, c, a))
                     .collect();
                 if outcomes.iter().any(|o| o.0) {
-                    let wins = outcomes.iter().filter(|o| o.1).count();
-                    let share = wins as f64 / outcomes.len() as f64;
-                    // Pairs (pockets, misses): how often the pocketing one
-                    // scores higher (ties count half).
-                    let (mut p, mut o) = (0u64, 0.0);
-                    for (x, ox) in outcomes.iter().enumerate() {
-                        for (y, oy) in outcomes.iter().enumerate() {
-                            // Both take the shot: pocket against miss.
-                            if ox.1 && oy.0 && !oy.1 {
-                                p += 1;
-                                let (sx, sy) = (cands.scores[x], cands.scores[y]);
-                                o += if sx > sy {
-                                    1.0
-                                } else if sx == sy {
-                                    0.5
-                                } else {
-                                    0.0
-                                };
-                            }
-                        }
-                    }
-                    let waits = outcomes.iter().filter(|o| !o.0).count();
-                    // Mean score of the candidates that shoot, of those
-                    // that take no shot, where a decision has both.
-                    let mean = |shoots: bool| {
-                        let v: Vec<f32> = (0..outcomes.len())
-                            .filter(|&k| outcomes[k].0 == shoots)
-                            .map(|k| cands.scores[k])
-                            .collect();
-                        v.iter().sum::<f32>() as f64 / v.len().max(1) as f64
-                    };
-                    if waits > 0 && waits < outcomes.len() {
-                        both += 1;
-                        shoot_q += mean(true);
-                        wait_q += mean(false);
-                    }
-                    decisions += 1;
-                    chosen_waits += !outcomes[best].0 as u32;
-                    share_sum += share;
-                    chosen_wins += outcomes[best].1 as u32;
-                    any_wins += (wins > 0) as u32;
-                    pairs += p;
-                    ordered += o;
-                    println!(
-                        "trial {i:>2}: {wins:>2}/{} candidates pocket, {waits:>2} take no shot, \
-                         the chosen ({}{best}) {}; pocketing above missing in {}",
-                        outcomes.len(),
-                        if cands.edited[best] { "edit " } else { "base " },
-                        match outcomes[best] {
-                            (_, true) => "pockets",
-                            (true, false) => "misses",
-                            (false, _) => "takes no shot",
-                        },
-                        if p > 0 {
-                            format!("{:.2} of {p} pairs", o / p as f64)
-                        } else {
-                            "no pairs".into()
-                        }
-                    );
+                    totals.add(i, &outcomes, &cands.scores, best, cands.edited(best));
                 }
             }
             for k in 0..cfg.agent.replan {
@@ -144,26 +195,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 ))?;
                 obs = t.observation;
                 if t.terminated || t.truncated {
-                    episode_wins += t.success as u32;
+                    totals.episode_wins += t.success as u32;
                     break 'ep;
                 }
             }
         }
     }
-    println!(
-        "{decisions} stroke decisions over {trials} trials ({episode_wins} pocketed): \
-         candidates pocket {:.1}% on average, the chosen {chosen_wins} ({:.1}%; \
-         {chosen_waits} chosen take no shot), some candidate in {any_wins}; of two shots, \
-         the pocketing one scores higher in {:.2} of {pairs} pairs",
-        100.0 * share_sum / decisions.max(1) as f64,
-        100.0 * chosen_wins as f64 / decisions.max(1) as f64,
-        ordered / pairs.max(1) as f64
-    );
-    println!(
-        "where some candidates shoot and some do not ({both} decisions), their mean \
-         scores: {:.3} shooting, {:.3} not",
-        shoot_q / both.max(1) as f64,
-        wait_q / both.max(1) as f64
-    );
+    totals.print(trials);
     Ok(())
 }
